@@ -1,0 +1,1 @@
+//! Client for the `a4a.v1` policy API.

@@ -1,0 +1,3 @@
+//! Open-loop load generator for a4a.
+
+fn main() {}

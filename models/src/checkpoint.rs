@@ -1,0 +1,240 @@
+//! Checkpoint directories: JSON configs and safetensors weights (single or sharded).
+
+use std::collections::{BTreeSet, HashMap};
+use std::path::{Path, PathBuf};
+use std::sync::{Arc, Mutex};
+
+use candle_core::safetensors::MmapedSafetensors;
+use candle_core::{DType, Device, Shape, Tensor};
+use candle_nn::var_builder::SimpleBackend;
+use candle_nn::{Init, VarBuilder};
+use serde::de::DeserializeOwned;
+
+use crate::error::{PolicyError, Result};
+
+/// Reads and parses a JSON file; errors name the file.
+pub fn read_json<T: DeserializeOwned>(path: &Path) -> Result<T> {
+    let text = std::fs::read_to_string(path).map_err(|e| PolicyError::checkpoint(path, e.to_string()))?;
+    serde_json::from_str(&text).map_err(|e| PolicyError::checkpoint(path, format!("invalid JSON: {e}")))
+}
+
+/// The safetensors files of a model directory: `<stem>.safetensors`, or the shards listed in
+/// `<stem>.safetensors.index.json`.
+pub fn safetensors_files(dir: &Path, stem: &str) -> Result<Vec<PathBuf>> {
+    let single = dir.join(format!("{stem}.safetensors"));
+    if single.is_file() {
+        return Ok(vec![single]);
+    }
+    let index_path = dir.join(format!("{stem}.safetensors.index.json"));
+    if !index_path.is_file() {
+        return Err(PolicyError::checkpoint(
+            dir,
+            format!("neither {stem}.safetensors nor {stem}.safetensors.index.json"),
+        ));
+    }
+    let index: serde_json::Value = read_json(&index_path)?;
+    let map = index
+        .get("weight_map")
+        .and_then(|m| m.as_object())
+        .ok_or_else(|| PolicyError::checkpoint(&index_path, "no `weight_map` object"))?;
+    let mut files: Vec<PathBuf> = Vec::new();
+    for (key, file) in map {
+        let file = file
+            .as_str()
+            .ok_or_else(|| PolicyError::checkpoint(&index_path, format!("weight_map[{key:?}] is not a file name")))?;
+        let path = dir.join(file);
+        if !files.contains(&path) {
+            if !path.is_file() {
+                return Err(PolicyError::checkpoint(&path, format!("shard listed for {key:?} is missing")));
+            }
+            files.push(path);
+        }
+    }
+    Ok(files)
+}
+
+/// A checkpoint's tensors behind a candle [`VarBuilder`], with errors that name the file, the
+/// key and both shapes, and a record of which keys the model consumed.
+///
+/// Sources: memory-mapped safetensors (single or sharded), tensors already in memory (from a
+/// pickle or msgpack reader), or shapes alone, which hands out zero-stride tensors so that the
+/// loader of a real-size config can be checked against its key list without any weights.
+pub struct Weights {
+    origin: PathBuf,
+    source: Source,
+    consumed: Mutex<BTreeSet<String>>,
+}
+
+enum Source {
+    Files { files: Vec<(PathBuf, MmapedSafetensors)>, index: HashMap<String, usize> },
+    Tensors(HashMap<String, Tensor>),
+    ShapeOnly(HashMap<String, Vec<usize>>),
+}
+
+impl Weights {
+    /// Memory-maps safetensors files (all shards of one checkpoint).
+    pub fn open(files: &[PathBuf]) -> Result<Arc<Self>> {
+        let mut opened = Vec::with_capacity(files.len());
+        let mut index = HashMap::new();
+        for (i, path) in files.iter().enumerate() {
+            // SAFETY: the file is mapped read-only; like every mmap user we rely on nobody
+            // truncating a checkpoint while it is being served.
+            let st = unsafe { MmapedSafetensors::new(path) }
+                .map_err(|e| PolicyError::checkpoint(path, format!("not a readable safetensors file: {e}")))?;
+            for (name, _) in st.tensors() {
+                index.insert(name, i);
+            }
+            opened.push((path.clone(), st));
+        }
+        let origin = files.first().cloned().unwrap_or_default();
+        Ok(Arc::new(Weights { origin, source: Source::Files { files: opened, index }, consumed: Default::default() }))
+    }
+
+    /// Tensors already in memory; `origin` names them in errors.
+    pub fn from_tensors(origin: impl Into<PathBuf>, tensors: HashMap<String, Tensor>) -> Arc<Self> {
+        Arc::new(Weights { origin: origin.into(), source: Source::Tensors(tensors), consumed: Default::default() })
+    }
+
+    /// Shapes only: every tensor handed out is a zero-stride zero of the requested shape.
+    pub fn shape_only(origin: impl Into<PathBuf>, shapes: impl IntoIterator<Item = (String, Vec<usize>)>) -> Arc<Self> {
+        let shapes = shapes.into_iter().collect();
+        Arc::new(Weights { origin: origin.into(), source: Source::ShapeOnly(shapes), consumed: Default::default() })
+    }
+
+    /// All keys, sorted.
+    pub fn keys(&self) -> Vec<String> {
+        let mut keys: Vec<String> = match &self.source {
+            Source::Files { index, .. } => index.keys().cloned().collect(),
+            Source::Tensors(t) => t.keys().cloned().collect(),
+            Source::ShapeOnly(s) => s.keys().cloned().collect(),
+        };
+        keys.sort();
+        keys
+    }
+
+    /// The stored shape of `key`.
+    pub fn shape(&self, key: &str) -> Option<Vec<usize>> {
+        match &self.source {
+            Source::Files { files, index } => {
+                let (_, st) = &files[*index.get(key)?];
+                st.get(key).ok().map(|v| v.shape().to_vec())
+            }
+            Source::Tensors(t) => t.get(key).map(|t| t.dims().to_vec()),
+            Source::ShapeOnly(s) => s.get(key).cloned(),
+        }
+    }
+
+    /// Whether `key` exists.
+    pub fn contains(&self, key: &str) -> bool {
+        match &self.source {
+            Source::Files { index, .. } => index.contains_key(key),
+            Source::Tensors(t) => t.contains_key(key),
+            Source::ShapeOnly(s) => s.contains_key(key),
+        }
+    }
+
+    /// Keys handed out so far.
+    pub fn consumed(&self) -> BTreeSet<String> {
+        self.consumed.lock().map(|c| c.clone()).unwrap_or_default()
+    }
+
+    /// Loads `key` as stored (any dtype is converted to `dtype`), without a shape check.
+    pub fn load(&self, key: &str, dtype: DType, dev: &Device) -> candle_core::Result<Tensor> {
+        let t = match &self.source {
+            Source::Files { files, index } => {
+                let Some(&i) = index.get(key) else { return Err(self.missing(key)) };
+                let (path, st) = &files[i];
+                st.load(key, dev).map_err(|e| candle_core::Error::Msg(format!("{}: {key}: {e}", path.display())))?
+            }
+            Source::Tensors(t) => t.get(key).ok_or_else(|| self.missing(key))?.to_device(dev)?,
+            Source::ShapeOnly(s) => {
+                let shape = s.get(key).ok_or_else(|| self.missing(key))?;
+                Tensor::zeros((), dtype, dev)?.broadcast_as(shape.as_slice())?
+            }
+        };
+        if let Ok(mut c) = self.consumed.lock() {
+            c.insert(key.to_string());
+        }
+        t.to_dtype(dtype)
+    }
+
+    /// A [`VarBuilder`] over these weights.
+    pub fn var_builder(self: &Arc<Self>, dtype: DType, dev: &Device) -> VarBuilder<'static> {
+        VarBuilder::from_backend(Box::new(Shared(self.clone())), dtype, dev.clone())
+    }
+
+    fn file_of(&self, key: &str) -> PathBuf {
+        match &self.source {
+            Source::Files { files, index } => {
+                index.get(key).map(|&i| files[i].0.clone()).unwrap_or(self.origin.clone())
+            }
+            _ => self.origin.clone(),
+        }
+    }
+
+    fn missing(&self, key: &str) -> candle_core::Error {
+        candle_core::Error::Msg(format!("{}: missing tensor `{key}`", self.origin.display()))
+    }
+}
+
+struct Shared(Arc<Weights>);
+
+impl SimpleBackend for Shared {
+    fn get(&self, s: Shape, name: &str, _: Init, dtype: DType, dev: &Device) -> candle_core::Result<Tensor> {
+        let w = &self.0;
+        let Some(found) = w.shape(name) else { return Err(w.missing(name)) };
+        if found.as_slice() != s.dims() {
+            return Err(candle_core::Error::Msg(format!(
+                "{}: tensor `{name}` has shape {found:?}, expected {:?}",
+                w.file_of(name).display(),
+                s.dims()
+            )));
+        }
+        w.load(name, dtype, dev)
+    }
+
+    fn get_unchecked(&self, name: &str, dtype: DType, dev: &Device) -> candle_core::Result<Tensor> {
+        self.0.load(name, dtype, dev)
+    }
+
+    fn contains_tensor(&self, name: &str) -> bool {
+        self.0.contains(name)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn write_fixture(dir: &Path) -> PathBuf {
+        let t = Tensor::arange(0f32, 6., &Device::Cpu).unwrap().reshape((2, 3)).unwrap();
+        let path = dir.join("model.safetensors");
+        candle_core::safetensors::save(&HashMap::from([("a.weight".to_string(), t)]), &path).unwrap();
+        path
+    }
+
+    #[test]
+    fn errors_name_file_key_and_shapes() {
+        let dir = std::env::temp_dir().join(format!("a4a-weights-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = write_fixture(&dir);
+        let w = Weights::open(std::slice::from_ref(&path)).unwrap();
+        let vb = w.var_builder(DType::F32, &Device::Cpu);
+        let err = vb.get((3, 2), "a.weight").unwrap_err().to_string();
+        assert!(err.contains("model.safetensors") && err.contains("a.weight"), "{err}");
+        assert!(err.contains("[2, 3]") && err.contains("[3, 2]"), "{err}");
+        let err = vb.get(3, "b.bias").unwrap_err().to_string();
+        assert!(err.contains("missing tensor `b.bias`"), "{err}");
+        assert_eq!(vb.get((2, 3), "a.weight").unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap(), 15.0);
+        assert_eq!(w.consumed(), BTreeSet::from(["a.weight".to_string()]));
+        std::fs::remove_dir_all(&dir).ok();
+    }
+
+    #[test]
+    fn shape_only_hands_out_zero_stride_tensors() {
+        let w = Weights::shape_only("keys.tsv", [("big".to_string(), vec![100_000, 100_000])]);
+        let t = w.var_builder(DType::F32, &Device::Cpu).get((100_000, 100_000), "big").unwrap();
+        assert_eq!(t.dims(), &[100_000, 100_000]);
+        assert_eq!(t.stride(), &[0, 0]);
+    }
+}

@@ -1,0 +1,2 @@
+//! Building blocks shared by the families (transformer layers, attention with explicit masks,
+//! rotary embeddings, norms, vision towers).
