@@ -1,5 +1,7 @@
 //! `a4a-server`: serves robot policies over gRPC (`serve`) and runs them offline (`predict`).
 
+use a4a_server::config::{FileConfig, ServeArgs};
+use anyhow::Context;
 use clap::{Parser, Subcommand};
 
 mod predict;
@@ -14,6 +16,8 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Command {
+    /// Serve models over gRPC (a4a.v1.PolicyService, health, reflection) with metrics.
+    Serve(ServeArgs),
     /// Run a model on a safetensors batch of LeRobot-named inputs and write the outputs.
     Predict(predict::PredictArgs),
 }
@@ -24,6 +28,65 @@ fn main() -> anyhow::Result<()> {
         .with_writer(std::io::stderr)
         .init();
     match Cli::parse().command {
+        Command::Serve(args) => serve(args),
         Command::Predict(args) => predict::run(args),
+    }
+}
+
+fn serve(args: ServeArgs) -> anyhow::Result<()> {
+    let file = args.config.as_deref().map(FileConfig::read).transpose()?;
+    let plan = args.plan(file.as_ref())?;
+    let options = args.server_options()?;
+    let embedded = if plan.iter().any(|m| matches!(m.source, a4a_server::config::ModelSource::Embedded(_))) {
+        let e = a4a_server::embedded::Materialized::create().context("writing out the embedded models")?;
+        tracing::info!(
+            models = ?e.models.iter().map(|(n, _)| n).collect::<Vec<_>>(),
+            dir = %e.root().display(),
+            "no model configured: serving the embedded default models"
+        );
+        Some(e)
+    } else {
+        None
+    };
+    let models = a4a_server::config::load(&plan, embedded.as_ref())?;
+    let runtime = tokio::runtime::Builder::new_multi_thread().enable_all().build().context("starting tokio")?;
+    runtime.block_on(async {
+        if !args.no_metrics {
+            a4a_server::metrics::install(args.metrics_addr)?;
+            tracing::info!(addr = %args.metrics_addr, "metrics");
+        }
+        let server = a4a_server::start(models, options).await?;
+        server.run_until(shutdown_signal()).await?;
+        anyhow::Ok(())
+    })?;
+    drop(embedded);
+    Ok(())
+}
+
+/// Resolves on SIGINT or SIGTERM.
+async fn shutdown_signal() {
+    let ctrl_c = async {
+        if let Err(e) = tokio::signal::ctrl_c().await {
+            tracing::error!(error = %e, "cannot listen for SIGINT");
+            std::future::pending::<()>().await;
+        }
+    };
+    #[cfg(unix)]
+    let term = async {
+        match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
+            Ok(mut s) => {
+                s.recv().await;
+            }
+            Err(e) => {
+                tracing::error!(error = %e, "cannot listen for SIGTERM");
+                std::future::pending::<()>().await;
+            }
+        }
+    };
+    #[cfg(not(unix))]
+    let term = std::future::pending::<()>();
+    tokio::select! {
+        _ = ctrl_c => tracing::info!("SIGINT"),
+        _ = term => tracing::info!("SIGTERM"),
     }
 }

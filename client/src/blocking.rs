@@ -1,0 +1,70 @@
+//! A synchronous wrapper for callers without an async runtime (simulators, evaluation
+//! scripts, C++/Python bindings). Each client owns a small single-threaded runtime.
+
+use std::sync::Arc;
+
+use tokio::runtime::Runtime;
+
+use crate::{ActionChunk, ClientError, ModelInfo, Observation, PredictOptions, Prediction, Result, StreamEvent};
+
+/// A blocking client. Clones share the connection and the runtime.
+#[derive(Debug, Clone)]
+pub struct Client {
+    inner: crate::Client,
+    runtime: Arc<Runtime>,
+}
+
+impl Client {
+    /// Connects to `endpoint` (see [`crate::Client::connect`]).
+    pub fn connect(endpoint: impl Into<String>) -> Result<Self> {
+        let runtime =
+            tokio::runtime::Builder::new_current_thread().enable_all().build().map_err(ClientError::Runtime)?;
+        let inner = runtime.block_on(crate::Client::connect(endpoint))?;
+        Ok(Client { inner, runtime: Arc::new(runtime) })
+    }
+
+    /// The async client underneath.
+    pub fn as_async(&self) -> &crate::Client {
+        &self.inner
+    }
+
+    /// The served models.
+    pub fn list_models(&self) -> Result<Vec<ModelInfo>> {
+        self.runtime.block_on(self.inner.list_models())
+    }
+
+    /// One model's description.
+    pub fn model_info(&self, name: &str) -> Result<ModelInfo> {
+        self.runtime.block_on(self.inner.model_info(name))
+    }
+
+    /// One action chunk for `observation`.
+    pub fn predict(&self, model: &str, observation: Observation) -> Result<ActionChunk> {
+        self.runtime.block_on(self.inner.predict(model, observation))
+    }
+
+    /// One action chunk with its timing, with per-request options.
+    pub fn predict_with(&self, model: &str, observation: Observation, options: &PredictOptions) -> Result<Prediction> {
+        self.runtime.block_on(self.inner.predict_with(model, observation, options))
+    }
+
+    /// The chunk step by step, as an iterator of events ending with [`StreamEvent::Done`].
+    pub fn predict_stream(&self, model: &str, observation: Observation, options: &PredictOptions) -> Result<Stream> {
+        let inner = self.runtime.block_on(self.inner.predict_stream(model, observation, options))?;
+        Ok(Stream { inner, runtime: Arc::clone(&self.runtime) })
+    }
+}
+
+/// The events of a blocking `predict_stream`.
+pub struct Stream {
+    inner: crate::PredictStream,
+    runtime: Arc<Runtime>,
+}
+
+impl Iterator for Stream {
+    type Item = Result<StreamEvent>;
+
+    fn next(&mut self) -> Option<Self::Item> {
+        self.runtime.block_on(self.inner.next()).transpose()
+    }
+}

@@ -1,0 +1,420 @@
+//! Protobuf ⇄ domain conversion, with every check that belongs to the network side: raw byte
+//! lengths, JPEG/PNG decoding, the pixel limit, tensor shapes, NaN/Inf in what the model spec
+//! does not cover. Model-level checks (cameras, state length, noise shape, points) stay in
+//! `PolicySpec::validate`, which the service calls next.
+
+use std::io::Cursor;
+use std::time::Duration;
+
+use a4a_models::{
+    ActionChunk, Family, Frame, Image, Instruction, Noise, Observation, Pixels, PointQuery, PointTracks, PolicySpec,
+    Request, Sampling, Stage, policy::check_finite,
+};
+use a4a_proto::v1 as pb;
+use image::{DynamicImage, ImageDecoder, ImageFormat, ImageReader};
+
+use crate::error::ServeError;
+
+/// Bytes per pixel of the decoded images (RGB8).
+const RGB_CHANNELS: u64 = 3;
+/// Decoder working memory allowed per output byte (JPEG/PNG decoders buffer rows and planes).
+const DECODE_ALLOC_FACTOR: u64 = 4;
+
+/// Network-facing limits on one request.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct RequestLimits {
+    /// Largest image accepted, in pixels (width × height), raw or encoded.
+    pub max_image_pixels: u64,
+}
+
+impl Default for RequestLimits {
+    fn default() -> Self {
+        RequestLimits { max_image_pixels: 16 * 1024 * 1024 }
+    }
+}
+
+/// The domain request of a `Predict` / `PredictStream` call.
+pub fn action_request(req: pb::PredictRequest, limits: &RequestLimits) -> Result<Request, ServeError> {
+    Ok(Request {
+        observation: observation(req.observation, limits)?,
+        points: None,
+        sampling: sampling(req.sampling, "sampling")?,
+        unnorm_key: non_empty(req.unnorm_key),
+    })
+}
+
+/// The domain request of a `PredictAffordance` call; `spec` supplies the default horizon.
+pub fn affordance_request(
+    req: pb::AffordanceRequest,
+    spec: &PolicySpec,
+    limits: &RequestLimits,
+) -> Result<Request, ServeError> {
+    let query = req.query.ok_or_else(|| ServeError::invalid("query", "missing; an affordance model needs points"))?;
+    let num_points = query.num_points as usize;
+    let valid = if query.valid.is_empty() { vec![true; num_points] } else { query.valid };
+    let default_horizon = spec.affordance.as_ref().map_or(0, |a| a.horizon);
+    let horizon = if req.horizon == 0 { default_horizon } else { req.horizon as usize };
+    Ok(Request {
+        observation: observation(req.observation, limits)?,
+        points: Some(PointQuery { num_points, frames: query.frames as usize, xyz: query.xyz, valid, horizon }),
+        sampling: sampling(req.sampling, "sampling")?,
+        unnorm_key: None,
+    })
+}
+
+fn non_empty(s: String) -> Option<String> {
+    if s.is_empty() { None } else { Some(s) }
+}
+
+/// Converts an observation; images are decoded here.
+pub fn observation(obs: Option<pb::Observation>, limits: &RequestLimits) -> Result<Observation, ServeError> {
+    let obs = obs.ok_or_else(|| ServeError::invalid("observation", "missing"))?;
+    let current = images(obs.images, "observation.images", limits)?;
+    let history = obs
+        .history
+        .into_iter()
+        .enumerate()
+        .map(|(i, f)| {
+            Ok(Frame {
+                images: images(f.images, &format!("observation.history[{i}].images"), limits)?,
+                state: Some(f.state).filter(|s| !s.is_empty()),
+            })
+        })
+        .collect::<Result<_, ServeError>>()?;
+    let instruction = if obs.instruction.is_empty() { Instruction::None } else { Instruction::Text(obs.instruction) };
+    let state = Some(obs.state).filter(|s| !s.is_empty());
+    Ok(Observation { images: current, state, instruction, history })
+}
+
+fn images(
+    map: std::collections::HashMap<String, pb::Image>,
+    field: &str,
+    limits: &RequestLimits,
+) -> Result<Vec<(String, Image)>, ServeError> {
+    // Sorted so that errors about several bad images are reproducible.
+    let mut entries: Vec<(String, pb::Image)> = map.into_iter().collect();
+    entries.sort_by(|a, b| a.0.cmp(&b.0));
+    entries
+        .into_iter()
+        .map(|(name, img)| {
+            let f = format!("{field}[\"{name}\"]");
+            Ok((name, image(img, &f, limits)?))
+        })
+        .collect()
+}
+
+/// Converts one image: raw RGB8 is checked against width × height × 3, JPEG/PNG are decoded
+/// to RGB8 after their header passes the pixel limit.
+pub fn image(img: pb::Image, field: &str, limits: &RequestLimits) -> Result<Image, ServeError> {
+    let encoding = pb::ImageEncoding::try_from(img.encoding)
+        .map_err(|_| ServeError::invalid(format!("{field}.encoding"), format!("unknown value {}", img.encoding)))?;
+    let format = match encoding {
+        pb::ImageEncoding::Rgb8 => return raw_image(img, field, limits),
+        pb::ImageEncoding::Jpeg => ImageFormat::Jpeg,
+        pb::ImageEncoding::Png => ImageFormat::Png,
+        pb::ImageEncoding::Unspecified => match image::guess_format(&img.data) {
+            Ok(f @ (ImageFormat::Jpeg | ImageFormat::Png)) => f,
+            _ if img.data.is_empty() => return Err(ServeError::invalid(format!("{field}.data"), "empty")),
+            _ => {
+                return Err(ServeError::invalid(
+                    format!("{field}.data"),
+                    "neither a JPEG nor a PNG file; set encoding = IMAGE_ENCODING_RGB8 for raw pixels",
+                ));
+            }
+        },
+    };
+    decode_image(&img, format, field, limits)
+}
+
+fn check_pixels(width: u64, height: u64, field: &str, limits: &RequestLimits) -> Result<(), ServeError> {
+    let pixels = width * height;
+    if pixels > limits.max_image_pixels {
+        return Err(ServeError::invalid(
+            field,
+            format!("{width}x{height} = {pixels} pixels exceeds the server's limit of {}", limits.max_image_pixels),
+        ));
+    }
+    Ok(())
+}
+
+fn raw_image(img: pb::Image, field: &str, limits: &RequestLimits) -> Result<Image, ServeError> {
+    if img.width == 0 || img.height == 0 {
+        return Err(ServeError::invalid(
+            field,
+            format!("raw RGB8 needs width and height (got {}x{})", img.width, img.height),
+        ));
+    }
+    let (w, h) = (u64::from(img.width), u64::from(img.height));
+    check_pixels(w, h, field, limits)?;
+    let expected = w * h * RGB_CHANNELS;
+    if img.data.len() as u64 != expected {
+        return Err(ServeError::invalid(
+            field,
+            format!("raw image has {} bytes, expected {expected} ({w}x{h}x3)", img.data.len()),
+        ));
+    }
+    Ok(Image { height: h as usize, width: w as usize, pixels: Pixels::Rgb8(img.data) })
+}
+
+fn decode_image(
+    img: &pb::Image,
+    format: ImageFormat,
+    field: &str,
+    limits: &RequestLimits,
+) -> Result<Image, ServeError> {
+    let name = if format == ImageFormat::Jpeg { "JPEG" } else { "PNG" };
+    let bad = |e: image::ImageError| ServeError::invalid(format!("{field}.data"), format!("undecodable {name}: {e}"));
+    let mut reader = ImageReader::with_format(Cursor::new(&img.data[..]), format);
+    let mut decode_limits = image::Limits::default();
+    decode_limits.max_alloc = Some(limits.max_image_pixels * RGB_CHANNELS * DECODE_ALLOC_FACTOR);
+    reader.limits(decode_limits);
+    let decoder = reader.into_decoder().map_err(bad)?;
+    let (w, h) = decoder.dimensions();
+    check_pixels(u64::from(w), u64::from(h), field, limits)?;
+    if (img.width != 0 && img.width != w) || (img.height != 0 && img.height != h) {
+        return Err(ServeError::invalid(
+            field,
+            format!("the {name} is {w}x{h} but the request says {}x{}", img.width, img.height),
+        ));
+    }
+    if w == 0 || h == 0 {
+        return Err(ServeError::invalid(field, format!("empty {name} ({w}x{h})")));
+    }
+    let rgb = DynamicImage::from_decoder(decoder).map_err(bad)?.into_rgb8();
+    Ok(Image { height: h as usize, width: w as usize, pixels: Pixels::Rgb8(rgb.into_raw()) })
+}
+
+/// Converts sampler controls; `field` is the message's path.
+pub fn sampling(s: Option<pb::Sampling>, field: &str) -> Result<Sampling, ServeError> {
+    let Some(s) = s else { return Ok(Sampling::default()) };
+    let noise = match s.noise {
+        Some(t) if !(t.shape.is_empty() && t.values.is_empty()) => Some(noise(t, &format!("{field}.noise"))?),
+        _ => None,
+    };
+    Ok(Sampling { seed: s.seed, noise, num_steps: (s.num_steps > 0).then_some(s.num_steps as usize) })
+}
+
+fn noise(t: pb::Tensor, field: &str) -> Result<Noise, ServeError> {
+    let shape: Vec<usize> = t.shape.iter().map(|&d| d as usize).collect();
+    let n: usize = shape.iter().product();
+    if t.values.len() != n {
+        return Err(ServeError::invalid(
+            format!("{field}.values"),
+            format!("{} values for shape {shape:?} ({n})", t.values.len()),
+        ));
+    }
+    check_finite(&t.values, &format!("{field}.values"))?;
+    Ok(Noise { shape, values: t.values })
+}
+
+/// An action chunk on the wire.
+pub fn chunk_to_pb(chunk: ActionChunk) -> pb::ActionChunk {
+    pb::ActionChunk {
+        steps: chunk.steps as u32,
+        dim: chunk.dim as u32,
+        values: chunk.values,
+        tokens: chunk.tokens.unwrap_or_default(),
+    }
+}
+
+/// Predicted tracks on the wire.
+pub fn tracks_to_pb(tracks: PointTracks) -> pb::PointTracks {
+    pb::PointTracks {
+        num_points: tracks.num_points as u32,
+        frames: tracks.horizon as u32,
+        xyz: tracks.xyz,
+        valid: tracks.valid,
+    }
+}
+
+/// The wire value of a family.
+pub fn family_to_pb(f: Family) -> pb::Family {
+    match f {
+        Family::Pi0 => pb::Family::Pi0,
+        Family::Pi05 => pb::Family::Pi05,
+        Family::OpenVla => pb::Family::Openvla,
+        Family::OpenVlaOft => pb::Family::OpenvlaOft,
+        Family::Octo => pb::Family::Octo,
+    }
+}
+
+/// The wire value of a stage.
+pub fn stage_to_pb(s: Stage) -> pb::Stage {
+    match s {
+        Stage::Action => pb::Stage::Action,
+        Stage::Affordance => pb::Stage::Affordance,
+    }
+}
+
+/// Where a `ModelInfo` comes from besides the spec.
+#[derive(Debug, Clone)]
+pub struct ModelDescription<'a> {
+    /// Model name.
+    pub name: &'a str,
+    /// Checkpoint content hash.
+    pub version: &'a str,
+    /// Where it was loaded from (`embedded:<name>` for the built-in default).
+    pub source: &'a str,
+    /// Device name, e.g. `cpu`.
+    pub device: &'a str,
+    /// Batching limits.
+    pub batching: pb::BatchingInfo,
+}
+
+/// Describes a model for `ListModels` / `GetModel`.
+pub fn model_info(spec: &PolicySpec, d: ModelDescription<'_>) -> pb::ModelInfo {
+    pb::ModelInfo {
+        name: d.name.to_string(),
+        family: family_to_pb(spec.family) as i32,
+        stage: stage_to_pb(spec.stage) as i32,
+        version: d.version.to_string(),
+        source: d.source.to_string(),
+        cameras: spec
+            .cameras
+            .iter()
+            .map(|c| pb::CameraInfo {
+                name: c.name.clone(),
+                width: c.width as u32,
+                height: c.height as u32,
+                required: c.required,
+            })
+            .collect(),
+        state_dim: spec.state_dim.unwrap_or(0) as u32,
+        action_dim: spec.action_dim as u32,
+        action_names: spec.action_names.clone(),
+        chunk_size: spec.chunk_size as u32,
+        history_frames: spec.history_frames as u32,
+        num_steps: spec.num_steps.unwrap_or(0) as u32,
+        noise_shape: spec.noise_shape.iter().flatten().map(|&d| d as u32).collect(),
+        affordance: spec.affordance.as_ref().map(|a| pb::AffordanceInfo {
+            num_points: a.num_points as u32,
+            context_frames: a.context_frames as u32,
+            horizon: a.horizon as u32,
+            frame: a.frame.clone(),
+        }),
+        normalized: spec.normalized,
+        unnorm_keys: spec.unnorm_keys.clone(),
+        default_unnorm_key: spec.default_unnorm_key.clone().unwrap_or_default(),
+        device: d.device.to_string(),
+        dtype: spec.dtype.clone(),
+        batching: Some(d.batching),
+        needs_instruction: spec.needs_instruction,
+    }
+}
+
+/// Microseconds, saturating.
+pub fn micros(d: Duration) -> u64 {
+    u64::try_from(d.as_micros()).unwrap_or(u64::MAX)
+}
+
+/// Parses a `grpc-timeout` header value (`1-8 digits` + `H|M|S|m|u|n`, gRPC over HTTP/2 spec).
+pub fn parse_grpc_timeout(value: &str) -> Option<Duration> {
+    const MAX_DIGITS: usize = 8;
+    let (&unit, digits) = value.as_bytes().split_last()?;
+    if digits.is_empty() || digits.len() > MAX_DIGITS || !digits.iter().all(u8::is_ascii_digit) {
+        return None;
+    }
+    let n = digits.iter().fold(0u64, |n, d| n * 10 + u64::from(d - b'0'));
+    Some(match unit {
+        b'H' => Duration::from_secs(n * 3600),
+        b'M' => Duration::from_secs(n * 60),
+        b'S' => Duration::from_secs(n),
+        b'm' => Duration::from_millis(n),
+        b'u' => Duration::from_micros(n),
+        b'n' => Duration::from_nanos(n),
+        _ => return None,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn limits() -> RequestLimits {
+        RequestLimits { max_image_pixels: 64 * 64 }
+    }
+
+    fn field_of(e: ServeError) -> String {
+        match e {
+            ServeError::Policy(a4a_models::PolicyError::InvalidInput { field, .. }) => field,
+            other => panic!("not an invalid-input error: {other}"),
+        }
+    }
+
+    fn encoded(format: ImageFormat, w: u32, h: u32) -> Vec<u8> {
+        let img = image::RgbImage::from_fn(w, h, |x, y| image::Rgb([(x * 7) as u8, (y * 5) as u8, 100]));
+        let mut out = Cursor::new(Vec::new());
+        DynamicImage::ImageRgb8(img).write_to(&mut out, format).expect("encode");
+        out.into_inner()
+    }
+
+    #[test]
+    fn raw_images_are_checked_against_their_size() {
+        let ok = pb::Image { data: vec![1; 4 * 2 * 3], encoding: 1, width: 4, height: 2 };
+        let img = image(ok.clone(), "f", &limits()).expect("valid");
+        assert_eq!((img.width, img.height), (4, 2));
+        let short = pb::Image { data: vec![1; 5], ..ok.clone() };
+        let e = image(short, "observation.images[\"front\"]", &limits()).unwrap_err();
+        assert!(e.to_string().contains("raw image has 5 bytes, expected 24 (4x2x3)"), "{e}");
+        assert_eq!(field_of(e), "observation.images[\"front\"]");
+        let no_size = pb::Image { width: 0, ..ok };
+        assert!(image(no_size, "f", &limits()).is_err());
+    }
+
+    #[test]
+    fn png_and_jpeg_decode_and_detect() {
+        for format in [ImageFormat::Png, ImageFormat::Jpeg] {
+            let data = encoded(format, 16, 8);
+            let img = image(pb::Image { data, encoding: 0, width: 0, height: 0 }, "f", &limits()).expect("decodes");
+            assert_eq!((img.width, img.height), (16, 8));
+            assert!(matches!(img.pixels, Pixels::Rgb8(ref p) if p.len() == 16 * 8 * 3));
+        }
+        let png = encoded(ImageFormat::Png, 16, 8);
+        let wrong = pb::Image { data: png, encoding: pb::ImageEncoding::Png as i32, width: 15, height: 8 };
+        assert!(image(wrong, "f", &limits()).unwrap_err().to_string().contains("16x8"));
+    }
+
+    #[test]
+    fn undecodable_and_oversized_images_name_the_field() {
+        let junk = pb::Image { data: vec![0xFF, 0xD8, 0xFF, 0, 1, 2], encoding: 0, width: 0, height: 0 };
+        assert_eq!(field_of(image(junk, "cam", &limits()).unwrap_err()), "cam.data");
+        let big = encoded(ImageFormat::Png, 65, 64);
+        let e = image(pb::Image { data: big, encoding: 0, width: 0, height: 0 }, "cam", &limits()).unwrap_err();
+        assert!(e.to_string().contains("exceeds the server's limit of 4096"), "{e}");
+        let raw_big = pb::Image { data: vec![0; 65 * 64 * 3], encoding: 1, width: 65, height: 64 };
+        assert!(image(raw_big, "cam", &limits()).is_err());
+        let text = pb::Image { data: b"hello".to_vec(), encoding: 0, width: 0, height: 0 };
+        assert!(image(text, "cam", &limits()).unwrap_err().to_string().contains("neither a JPEG nor a PNG"));
+    }
+
+    #[test]
+    fn noise_shape_and_finiteness() {
+        let s = pb::Sampling {
+            seed: None,
+            noise: Some(pb::Tensor { shape: vec![2, 2], values: vec![0.0, 1.0, f32::NAN, 2.0] }),
+            num_steps: 0,
+        };
+        assert_eq!(field_of(sampling(Some(s), "sampling").unwrap_err()), "sampling.noise.values[2]");
+        let s =
+            pb::Sampling { seed: Some(3), noise: Some(pb::Tensor { shape: vec![3], values: vec![0.0] }), num_steps: 4 };
+        assert_eq!(field_of(sampling(Some(s), "sampling").unwrap_err()), "sampling.noise.values");
+        let s = pb::Sampling { seed: Some(3), noise: None, num_steps: 4 };
+        assert_eq!(
+            sampling(Some(s), "sampling").expect("ok"),
+            Sampling { seed: Some(3), noise: None, num_steps: Some(4) }
+        );
+    }
+
+    #[test]
+    fn grpc_timeout_values() {
+        assert_eq!(parse_grpc_timeout("250m"), Some(Duration::from_millis(250)));
+        assert_eq!(parse_grpc_timeout("3S"), Some(Duration::from_secs(3)));
+        assert_eq!(parse_grpc_timeout("1H"), Some(Duration::from_secs(3600)));
+        assert_eq!(parse_grpc_timeout("99999999u"), Some(Duration::from_micros(99_999_999)));
+        assert_eq!(parse_grpc_timeout("123456789n"), None);
+        assert_eq!(parse_grpc_timeout("m"), None);
+        assert_eq!(parse_grpc_timeout("5x"), None);
+        assert_eq!(parse_grpc_timeout(""), None);
+        assert_eq!(parse_grpc_timeout("5\u{e9}"), None);
+    }
+}

@@ -1,0 +1,451 @@
+//! `a4a-server serve` configuration: flags with environment fallbacks, plus an optional TOML
+//! file listing the models (docs/operations.md).
+
+use std::net::SocketAddr;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::time::Duration;
+
+use a4a_models::LoadOptions;
+use candle_core::Device;
+use serde::Deserialize;
+
+use crate::api::RequestLimits;
+use crate::batcher::BatchLimits;
+use crate::embedded;
+use crate::registry::{ModelSpec, checkpoint_version};
+use crate::server::ServerOptions;
+
+/// Default gRPC address (loopback: exposing the server is a deliberate choice).
+pub const DEFAULT_ADDR: &str = "127.0.0.1:50051";
+/// Default Prometheus address.
+pub const DEFAULT_METRICS_ADDR: &str = "127.0.0.1:9187";
+/// Default largest batch.
+pub const DEFAULT_MAX_BATCH: usize = 8;
+/// Default batching delay: none, batch only what queued up while the model was busy.
+pub const DEFAULT_MAX_DELAY_MS: u64 = 0;
+/// Default admitted requests per model.
+pub const DEFAULT_QUEUE_CAPACITY: usize = 64;
+/// Default largest image, pixels (4096 × 4096).
+pub const DEFAULT_MAX_IMAGE_PIXELS: u64 = 4096 * 4096;
+/// Default largest message, bytes.
+pub const DEFAULT_MAX_MESSAGE_BYTES: usize = 64 << 20;
+/// Default drain deadline, seconds.
+pub const DEFAULT_DRAIN_TIMEOUT_SECS: f64 = 10.0;
+
+/// Flags of `a4a-server serve`; each has an `A4A_*` environment fallback.
+#[derive(clap::Args, Debug, Clone)]
+pub struct ServeArgs {
+    /// gRPC listen address.
+    #[arg(long, env = "A4A_ADDR", default_value = DEFAULT_ADDR)]
+    pub addr: SocketAddr,
+    /// Prometheus metrics listen address (text format, any path).
+    #[arg(long, env = "A4A_METRICS_ADDR", default_value = DEFAULT_METRICS_ADDR)]
+    pub metrics_addr: SocketAddr,
+    /// Do not serve metrics.
+    #[arg(long, env = "A4A_NO_METRICS")]
+    pub no_metrics: bool,
+    /// TOML file listing the models (`[[models]]` tables).
+    #[arg(long, env = "A4A_CONFIG")]
+    pub config: Option<PathBuf>,
+    /// A model directory to serve, as `DIR` or `NAME=DIR`; repeatable, comma-separated in the
+    /// environment. Served after the models of `--config`.
+    #[arg(long = "model", env = "A4A_MODELS", value_delimiter = ',')]
+    pub models: Vec<String>,
+    /// Device for models that name none: `cpu` or `cuda:N`.
+    #[arg(long, env = "A4A_DEVICE", default_value = "cpu")]
+    pub device: String,
+    /// Largest batch, for models that set none.
+    #[arg(long, env = "A4A_MAX_BATCH", default_value_t = DEFAULT_MAX_BATCH)]
+    pub max_batch: usize,
+    /// Milliseconds the oldest queued job waits for company, for models that set none.
+    #[arg(long, env = "A4A_MAX_DELAY_MS", default_value_t = DEFAULT_MAX_DELAY_MS)]
+    pub max_delay_ms: u64,
+    /// Requests admitted per model (preprocessing or queued), for models that set none.
+    #[arg(long, env = "A4A_QUEUE_CAPACITY", default_value_t = DEFAULT_QUEUE_CAPACITY)]
+    pub queue_capacity: usize,
+    /// Largest image accepted, in pixels.
+    #[arg(long, env = "A4A_MAX_IMAGE_PIXELS", default_value_t = DEFAULT_MAX_IMAGE_PIXELS)]
+    pub max_image_pixels: u64,
+    /// Largest request or response message, bytes.
+    #[arg(long, env = "A4A_MAX_MESSAGE_BYTES", default_value_t = DEFAULT_MAX_MESSAGE_BYTES)]
+    pub max_message_bytes: usize,
+    /// Requests preprocessed at once across all models (default: the number of CPUs).
+    #[arg(long, env = "A4A_PREPROCESS_THREADS")]
+    pub preprocess_threads: Option<usize>,
+    /// Seconds a shutdown waits for in-flight requests before cancelling them.
+    #[arg(long, env = "A4A_DRAIN_TIMEOUT_SECS", default_value_t = DEFAULT_DRAIN_TIMEOUT_SECS)]
+    pub drain_timeout_secs: f64,
+}
+
+/// Errors in the configuration.
+#[derive(Debug, thiserror::Error)]
+pub enum ConfigError {
+    /// The TOML file cannot be read.
+    #[error("{path}: {source}")]
+    Read {
+        /// The file.
+        path: PathBuf,
+        /// The cause.
+        source: std::io::Error,
+    },
+    /// The TOML file does not parse.
+    #[error("{path}: {source}")]
+    Parse {
+        /// The file.
+        path: PathBuf,
+        /// The cause.
+        source: toml::de::Error,
+    },
+    /// A value is out of range or inconsistent.
+    #[error("{0}")]
+    Invalid(String),
+    /// A model does not load.
+    #[error("model {name:?} ({source_path}): {error}")]
+    Load {
+        /// The model.
+        name: String,
+        /// Where it was loaded from.
+        source_path: String,
+        /// The cause.
+        error: Box<a4a_models::PolicyError>,
+    },
+    /// The embedded checkpoints cannot be written out.
+    #[error("embedded models: {0}")]
+    Embedded(std::io::Error),
+}
+
+/// The TOML model list.
+#[derive(Debug, Clone, Deserialize, Default, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct FileConfig {
+    /// Models, in serving order.
+    #[serde(default)]
+    pub models: Vec<ModelEntry>,
+}
+
+/// One `[[models]]` table.
+#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct ModelEntry {
+    /// Name used in requests.
+    pub name: String,
+    /// Checkpoint directory; relative paths are relative to the TOML file.
+    pub path: PathBuf,
+    /// `cpu` or `cuda:N`.
+    pub device: Option<String>,
+    /// Largest batch.
+    pub max_batch: Option<usize>,
+    /// Milliseconds the oldest queued job waits for company.
+    pub max_delay_ms: Option<u64>,
+    /// Requests admitted at once.
+    pub queue_capacity: Option<usize>,
+    /// `tokenizer.json` to use instead of the checkpoint's.
+    pub tokenizer: Option<PathBuf>,
+    /// Default dataset statistics key for un-normalisation.
+    pub unnorm_key: Option<String>,
+}
+
+impl FileConfig {
+    /// Parses TOML text; relative paths are resolved against `base`.
+    pub fn parse(text: &str, path: &Path) -> Result<Self, ConfigError> {
+        let mut cfg: FileConfig =
+            toml::from_str(text).map_err(|source| ConfigError::Parse { path: path.to_path_buf(), source })?;
+        let base = path.parent().unwrap_or(Path::new("."));
+        for m in &mut cfg.models {
+            if m.path.is_relative() {
+                m.path = base.join(&m.path);
+            }
+            if let Some(t) = &m.tokenizer
+                && t.is_relative()
+            {
+                m.tokenizer = Some(base.join(t));
+            }
+        }
+        Ok(cfg)
+    }
+
+    /// Reads and parses a TOML file.
+    pub fn read(path: &Path) -> Result<Self, ConfigError> {
+        let text =
+            std::fs::read_to_string(path).map_err(|source| ConfigError::Read { path: path.to_path_buf(), source })?;
+        Self::parse(&text, path)
+    }
+}
+
+/// Parses `cpu` / `cuda:N` (`cuda` alone means `cuda:0`).
+pub fn parse_device(s: &str) -> Result<Device, ConfigError> {
+    let bad = |why: String| ConfigError::Invalid(format!("device {s:?}: {why}"));
+    match s {
+        "cpu" => Ok(Device::Cpu),
+        _ => {
+            let ordinal = match s.strip_prefix("cuda") {
+                Some("") => 0,
+                Some(rest) => rest
+                    .strip_prefix(':')
+                    .and_then(|n| n.parse::<usize>().ok())
+                    .ok_or_else(|| bad("expected cuda:N".into()))?,
+                None => return Err(bad("expected cpu or cuda:N".into())),
+            };
+            Device::new_cuda(ordinal).map_err(|e| bad(e.to_string()))
+        }
+    }
+}
+
+/// Where a model comes from.
+#[derive(Debug, Clone, PartialEq)]
+pub enum ModelSource {
+    /// A checkpoint directory.
+    Dir(PathBuf),
+    /// An embedded checkpoint, by name.
+    Embedded(String),
+}
+
+/// A model to load, with its settings resolved.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PlannedModel {
+    /// Name used in requests.
+    pub name: String,
+    /// Where it comes from.
+    pub source: ModelSource,
+    /// Device name.
+    pub device: String,
+    /// Batching limits.
+    pub batching: BatchLimits,
+    /// Tokenizer override.
+    pub tokenizer: Option<PathBuf>,
+    /// Default un-normalisation key.
+    pub unnorm_key: Option<String>,
+}
+
+impl ServeArgs {
+    fn default_batching(&self) -> BatchLimits {
+        BatchLimits {
+            max_batch: self.max_batch,
+            max_delay: Duration::from_millis(self.max_delay_ms),
+            queue_capacity: self.queue_capacity,
+        }
+    }
+
+    /// The models to serve: the TOML list, then `--model`, or else the embedded default.
+    pub fn plan(&self, file: Option<&FileConfig>) -> Result<Vec<PlannedModel>, ConfigError> {
+        let defaults = self.default_batching();
+        let mut plan = Vec::new();
+        for m in file.map(|f| f.models.as_slice()).unwrap_or_default() {
+            plan.push(PlannedModel {
+                name: m.name.clone(),
+                source: ModelSource::Dir(m.path.clone()),
+                device: m.device.clone().unwrap_or_else(|| self.device.clone()),
+                batching: BatchLimits {
+                    max_batch: m.max_batch.unwrap_or(defaults.max_batch),
+                    max_delay: m.max_delay_ms.map_or(defaults.max_delay, Duration::from_millis),
+                    queue_capacity: m.queue_capacity.unwrap_or(defaults.queue_capacity),
+                },
+                tokenizer: m.tokenizer.clone(),
+                unnorm_key: m.unnorm_key.clone(),
+            });
+        }
+        for spec in &self.models {
+            let (name, dir) = match spec.split_once('=') {
+                Some((name, dir)) => (name.to_string(), PathBuf::from(dir)),
+                None => {
+                    let dir = PathBuf::from(spec);
+                    let name = dir.file_name().and_then(|n| n.to_str()).unwrap_or(spec).to_string();
+                    (name, dir)
+                }
+            };
+            plan.push(PlannedModel {
+                name,
+                source: ModelSource::Dir(dir),
+                device: self.device.clone(),
+                batching: defaults,
+                tokenizer: None,
+                unnorm_key: None,
+            });
+        }
+        if plan.is_empty() {
+            for name in embedded::names() {
+                plan.push(PlannedModel {
+                    name: name.to_string(),
+                    source: ModelSource::Embedded(name.to_string()),
+                    device: self.device.clone(),
+                    batching: defaults,
+                    tokenizer: None,
+                    unnorm_key: None,
+                });
+            }
+        }
+        validate_plan(&plan)?;
+        Ok(plan)
+    }
+
+    /// Server-wide settings.
+    pub fn server_options(&self) -> Result<ServerOptions, ConfigError> {
+        if !(self.drain_timeout_secs.is_finite() && self.drain_timeout_secs >= 0.0) {
+            return Err(ConfigError::Invalid(format!(
+                "--drain-timeout-secs {} is not a duration",
+                self.drain_timeout_secs
+            )));
+        }
+        let defaults = ServerOptions::default();
+        Ok(ServerOptions {
+            addr: self.addr,
+            limits: RequestLimits { max_image_pixels: self.max_image_pixels },
+            max_message_bytes: self.max_message_bytes,
+            preprocess_threads: self.preprocess_threads.unwrap_or(defaults.preprocess_threads).max(1),
+            drain_timeout: Duration::from_secs_f64(self.drain_timeout_secs),
+            http2_keepalive: defaults.http2_keepalive,
+        })
+    }
+}
+
+fn validate_plan(plan: &[PlannedModel]) -> Result<(), ConfigError> {
+    if plan.is_empty() {
+        return Err(ConfigError::Invalid(
+            "no models: pass --config FILE or --model DIR (this build embeds no default model)".into(),
+        ));
+    }
+    for (i, m) in plan.iter().enumerate() {
+        if m.name.is_empty() {
+            return Err(ConfigError::Invalid(format!("model #{i} has an empty name")));
+        }
+        if plan[..i].iter().any(|o| o.name == m.name) {
+            return Err(ConfigError::Invalid(format!("model name {:?} is used twice", m.name)));
+        }
+        if m.batching.max_batch == 0 || m.batching.queue_capacity == 0 {
+            return Err(ConfigError::Invalid(format!(
+                "model {:?}: max_batch and queue_capacity must be at least 1",
+                m.name
+            )));
+        }
+    }
+    Ok(())
+}
+
+/// Loads the planned models. Embedded checkpoints are written to `embedded_dir`'s directory,
+/// which must outlive the server.
+pub fn load(plan: &[PlannedModel], embedded: Option<&embedded::Materialized>) -> Result<Vec<ModelSpec>, ConfigError> {
+    let mut specs = Vec::with_capacity(plan.len());
+    for m in plan {
+        let (dir, source) = match &m.source {
+            ModelSource::Dir(dir) => (dir.clone(), dir.display().to_string()),
+            ModelSource::Embedded(name) => {
+                let dir = embedded
+                    .and_then(|e| e.models.iter().find(|(n, _)| n == name))
+                    .map(|(_, d)| d.clone())
+                    .ok_or_else(|| ConfigError::Invalid(format!("no embedded model {name:?} in this build")))?;
+                (dir, format!("embedded:{name}"))
+            }
+        };
+        let load_err =
+            |error| ConfigError::Load { name: m.name.clone(), source_path: source.clone(), error: Box::new(error) };
+        let device = parse_device(&m.device)?;
+        let opts =
+            LoadOptions { device: device.clone(), tokenizer: m.tokenizer.clone(), unnorm_key: m.unnorm_key.clone() };
+        let t0 = std::time::Instant::now();
+        let policy = a4a_models::load(&dir, &opts).map_err(load_err)?;
+        let version = checkpoint_version(&dir).map_err(load_err)?;
+        tracing::info!(
+            model = %m.name,
+            source = %source,
+            family = %policy.spec().family,
+            stage = %policy.spec().stage,
+            version = %version,
+            secs = t0.elapsed().as_secs_f64(),
+            "loaded"
+        );
+        specs.push(ModelSpec {
+            name: m.name.clone(),
+            policy: Arc::from(policy),
+            source,
+            version,
+            device,
+            batching: m.batching,
+        });
+    }
+    Ok(specs)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use clap::Parser;
+
+    #[derive(Parser)]
+    struct Cli {
+        #[command(flatten)]
+        serve: ServeArgs,
+    }
+
+    fn args(argv: &[&str]) -> ServeArgs {
+        Cli::try_parse_from(std::iter::once("serve").chain(argv.iter().copied())).expect("parses").serve
+    }
+
+    #[test]
+    fn toml_models_resolve_paths_and_defaults() {
+        let text = r#"
+            [[models]]
+            name = "pi0"
+            path = "ckpt/pi0"
+            max_batch = 4
+            max_delay_ms = 2
+
+            [[models]]
+            name = "octo"
+            path = "/abs/octo"
+            device = "cpu"
+            queue_capacity = 3
+        "#;
+        let file = FileConfig::parse(text, Path::new("/etc/a4a/models.toml")).expect("parses");
+        let plan = args(&["--max-batch", "16"]).plan(Some(&file)).expect("valid");
+        assert_eq!(plan.len(), 2);
+        assert_eq!(plan[0].source, ModelSource::Dir(PathBuf::from("/etc/a4a/ckpt/pi0")));
+        assert_eq!(plan[0].batching.max_batch, 4);
+        assert_eq!(plan[0].batching.max_delay, Duration::from_millis(2));
+        assert_eq!(plan[0].batching.queue_capacity, DEFAULT_QUEUE_CAPACITY);
+        assert_eq!(plan[1].source, ModelSource::Dir(PathBuf::from("/abs/octo")));
+        assert_eq!(plan[1].batching.max_batch, 16);
+        assert_eq!(plan[1].batching.queue_capacity, 3);
+    }
+
+    #[test]
+    fn unknown_keys_and_duplicates_are_refused() {
+        let bad = "[[models]]\nname = \"a\"\npath = \"x\"\nmax_batchh = 3\n";
+        assert!(matches!(FileConfig::parse(bad, Path::new("m.toml")), Err(ConfigError::Parse { .. })));
+        let twice = "[[models]]\nname = \"a\"\npath = \"x\"\n[[models]]\nname = \"a\"\npath = \"y\"\n";
+        let file = FileConfig::parse(twice, Path::new("m.toml")).expect("parses");
+        assert!(matches!(args(&[]).plan(Some(&file)), Err(ConfigError::Invalid(_))));
+        let zero = "[[models]]\nname = \"a\"\npath = \"x\"\nmax_batch = 0\n";
+        let file = FileConfig::parse(zero, Path::new("m.toml")).expect("parses");
+        assert!(matches!(args(&[]).plan(Some(&file)), Err(ConfigError::Invalid(_))));
+    }
+
+    #[test]
+    fn model_flags_name_models_after_their_directory() {
+        let plan = args(&["--model", "ckpts/pi0_libero", "--model", "fast=other/dir"]).plan(None).expect("valid");
+        assert_eq!(plan[0].name, "pi0_libero");
+        assert_eq!(plan[1].name, "fast");
+        assert_eq!(plan[1].source, ModelSource::Dir(PathBuf::from("other/dir")));
+    }
+
+    #[test]
+    fn no_models_means_the_embedded_default() {
+        match args(&[]).plan(None) {
+            Ok(plan) => {
+                assert_eq!(plan.iter().map(|m| m.name.as_str()).collect::<Vec<_>>(), embedded::names());
+                assert!(plan.iter().all(|m| matches!(m.source, ModelSource::Embedded(_))));
+            }
+            Err(e) => {
+                assert!(embedded::names().is_empty(), "{e}");
+                assert!(e.to_string().contains("embeds no default model"));
+            }
+        }
+    }
+
+    #[test]
+    fn devices() {
+        assert!(matches!(parse_device("cpu"), Ok(Device::Cpu)));
+        assert!(parse_device("tpu").is_err());
+        assert!(parse_device("cuda:x").is_err());
+    }
+}

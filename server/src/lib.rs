@@ -1,0 +1,24 @@
+//! a4a-server: serves robot policies over gRPC (`a4a.v1.PolicyService`) with dynamic
+//! batching, streaming, health, reflection and Prometheus metrics.
+//!
+//! Layers, request side first: [`api`] turns protobuf into domain requests and checks what
+//! the network can get wrong; [`service`] admits, preprocesses (off the model thread) and
+//! queues; [`batcher`] decides which queued jobs share a forward pass; [`worker`] runs them on
+//! one OS thread per model; [`server`] assembles the gRPC services and shuts down gracefully.
+
+pub mod api;
+pub mod batcher;
+pub mod config;
+pub mod embedded;
+pub mod error;
+pub mod fit;
+pub mod metrics;
+pub mod registry;
+pub mod server;
+pub mod service;
+pub mod worker;
+
+pub use batcher::BatchLimits;
+pub use error::ServeError;
+pub use registry::ModelSpec;
+pub use server::{RunningServer, ServerOptions, start};

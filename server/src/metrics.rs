@@ -1,0 +1,84 @@
+//! Prometheus metrics: names, buckets, and the exporter on its own port.
+//!
+//! Without an installed exporter (tests, the offline runner) every macro is a no-op.
+
+use std::net::SocketAddr;
+use std::time::Duration;
+
+use metrics::{Unit, describe_counter, describe_gauge, describe_histogram};
+use metrics_exporter_prometheus::{Matcher, PrometheusBuilder};
+
+/// Requests answered, by `model`, `rpc` and status `code` (rendered with a `_total` suffix).
+pub const REQUESTS: &str = "a4a_requests";
+/// Receive-to-send latency per request, by `model` and `rpc`.
+pub const REQUEST_DURATION: &str = "a4a_request_duration_seconds";
+/// Time from enqueueing to the start of the request's batch, by `model`.
+pub const QUEUE_DURATION: &str = "a4a_queue_duration_seconds";
+/// Decoding, validation and `Policy::prepare` per request, by `model`.
+pub const PREPROCESS_DURATION: &str = "a4a_preprocess_duration_seconds";
+/// One batch's forward pass on the model thread, by `model`.
+pub const INFERENCE_DURATION: &str = "a4a_inference_duration_seconds";
+/// Building the response from the model output, by `model`.
+pub const POSTPROCESS_DURATION: &str = "a4a_postprocess_duration_seconds";
+/// Requests per forward pass, by `model`.
+pub const BATCH_SIZE: &str = "a4a_batch_size";
+/// Admitted requests (preprocessing or queued) not yet in a batch, by `model`.
+pub const QUEUE_DEPTH: &str = "a4a_queue_depth";
+/// Jobs dropped before running, by `model` and `reason` (`cancelled`, `deadline_exceeded`).
+pub const JOBS_DROPPED: &str = "a4a_jobs_dropped";
+/// 1 once the model has run its warm-up forward and serves, else 0, by `model`.
+pub const MODEL_READY: &str = "a4a_model_ready";
+/// Duration of the warm-up forward, by `model`.
+pub const WARMUP_DURATION: &str = "a4a_warmup_duration_seconds";
+
+/// Latency buckets, seconds: 100 µs to 60 s.
+const LATENCY_BUCKETS: &[f64] = &[
+    0.0001, 0.00025, 0.0005, 0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0, 30.0, 60.0,
+];
+/// Batch-size buckets (requests).
+const BATCH_BUCKETS: &[f64] = &[1.0, 2.0, 3.0, 4.0, 6.0, 8.0, 12.0, 16.0, 24.0, 32.0, 48.0, 64.0, 128.0, 256.0];
+
+/// Errors of the metrics exporter.
+#[derive(Debug, thiserror::Error)]
+#[error("metrics exporter on {addr}: {source}")]
+pub struct MetricsError {
+    addr: SocketAddr,
+    #[source]
+    source: metrics_exporter_prometheus::BuildError,
+}
+
+/// Installs the global recorder and serves `GET /metrics` (any path) on `addr`. Needs a tokio
+/// runtime.
+pub fn install(addr: SocketAddr) -> Result<(), MetricsError> {
+    let err = |source| MetricsError { addr, source };
+    PrometheusBuilder::new()
+        .with_http_listener(addr)
+        .with_recommended_naming(true)
+        .set_buckets_for_metric(Matcher::Suffix("_seconds".into()), LATENCY_BUCKETS)
+        .map_err(err)?
+        .set_buckets_for_metric(Matcher::Full(BATCH_SIZE.into()), BATCH_BUCKETS)
+        .map_err(err)?
+        .install()
+        .map_err(err)?;
+    describe();
+    Ok(())
+}
+
+fn describe() {
+    describe_counter!(REQUESTS, "Requests answered, by model, rpc and gRPC status code.");
+    describe_histogram!(REQUEST_DURATION, Unit::Seconds, "Receive-to-send latency per request.");
+    describe_histogram!(QUEUE_DURATION, Unit::Seconds, "Time from enqueueing to the start of the batch.");
+    describe_histogram!(PREPROCESS_DURATION, Unit::Seconds, "Image decoding, validation and preprocessing.");
+    describe_histogram!(INFERENCE_DURATION, Unit::Seconds, "Forward pass of one batch.");
+    describe_histogram!(POSTPROCESS_DURATION, Unit::Seconds, "Building the response from the model output.");
+    describe_histogram!(BATCH_SIZE, Unit::Count, "Requests per forward pass.");
+    describe_gauge!(QUEUE_DEPTH, Unit::Count, "Admitted requests not yet in a batch.");
+    describe_counter!(JOBS_DROPPED, "Jobs dropped before running (cancelled, deadline_exceeded).");
+    describe_gauge!(MODEL_READY, "1 once the model has warmed up and serves.");
+    describe_gauge!(WARMUP_DURATION, Unit::Seconds, "Duration of the warm-up forward.");
+}
+
+/// Records a duration in seconds on histogram `name` for `model`.
+pub fn observe(name: &'static str, model: &str, d: Duration) {
+    metrics::histogram!(name, "model" => model.to_string()).record(d.as_secs_f64());
+}
