@@ -1,3 +1,491 @@
-//! Open-loop load generator for a4a.
+//! `a4a-loadtest`: open-loop gRPC load against an a4a server.
+//!
+//! Request i is due at `t0 + i / rate`; its latency is measured from that intended send time,
+//! so a stalled server is charged for every request it delayed (no coordinated omission).
+//! With `--rate 0` the load is closed-loop instead: `--concurrency` clients each send their
+//! next request when the previous one returns (throughput at saturation; latencies are then
+//! service times). Bounded by `--requests` and `--duration-secs`; loopback only unless
+//! `--allow-remote`.
 
-fn main() {}
+use std::collections::BTreeMap;
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use a4a_client::Client;
+use a4a_proto::v1 as pb;
+use anyhow::{Context, bail};
+use clap::{Parser, ValueEnum};
+use hdrhistogram::Histogram;
+use serde::Serialize;
+use tokio::sync::{Semaphore, mpsc};
+
+/// Highest latency the histograms track, µs (one minute).
+const MAX_TRACKED_US: u64 = 60_000_000;
+/// Significant digits of the histograms.
+const HISTOGRAM_DIGITS: u8 = 3;
+/// Instruction sent with every request.
+const INSTRUCTION: &str = "pick up the red cube";
+
+#[derive(Parser, Debug, Clone)]
+#[command(version, about = "Open-loop gRPC load generator for a4a servers")]
+struct Args {
+    /// Server endpoint.
+    #[arg(long, default_value = "http://127.0.0.1:50051")]
+    endpoint: String,
+    /// Model to load (default: the first one the server lists).
+    #[arg(long)]
+    model: Option<String>,
+    /// Target request rate, per second; 0 runs closed-loop clients instead.
+    #[arg(long, default_value_t = 0.0)]
+    rate: f64,
+    /// Requests in flight at most (open loop), or clients (closed loop).
+    #[arg(long, default_value_t = 1)]
+    concurrency: usize,
+    /// HTTP/2 connections the requests are spread over (default: one per concurrent request, at most 64).
+    #[arg(long)]
+    connections: Option<usize>,
+    /// Requests to send, warm-up included.
+    #[arg(long, default_value_t = 200)]
+    requests: usize,
+    /// Leading requests left out of the statistics.
+    #[arg(long, default_value_t = 10)]
+    warmup: usize,
+    /// Stop sending after this many seconds, whatever `--requests` says.
+    #[arg(long, default_value_t = 60.0)]
+    duration_secs: f64,
+    /// How images travel.
+    #[arg(long, value_enum, default_value_t = ImageMode::Raw)]
+    images: ImageMode,
+    /// Image width (default: each camera's working width).
+    #[arg(long)]
+    image_width: Option<u32>,
+    /// Image height (default: each camera's working height).
+    #[arg(long)]
+    image_height: Option<u32>,
+    /// Only the required cameras (default: every camera the model reads).
+    #[arg(long)]
+    required_cameras_only: bool,
+    /// Call PredictStream instead of Predict.
+    #[arg(long)]
+    stream: bool,
+    /// Per-request deadline in milliseconds (sent as grpc-timeout); 0 means none.
+    #[arg(long, default_value_t = 0)]
+    timeout_ms: u64,
+    /// Write the report as JSON to this file (`-` for stdout, after the table).
+    #[arg(long)]
+    json: Option<String>,
+    /// Label stored in the JSON report (e.g. "batching on, 16 clients").
+    #[arg(long, default_value = "")]
+    label: String,
+    /// Allow a non-loopback endpoint.
+    #[arg(long)]
+    allow_remote: bool,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+enum ImageMode {
+    /// Raw RGB8 pixels.
+    Raw,
+    /// JPEG, encoded once before the run.
+    Jpeg,
+}
+
+/// One finished request.
+struct Sample {
+    index: usize,
+    intended: Instant,
+    sent: Instant,
+    done: Instant,
+    /// It waited for a free slot because `concurrency` requests were in flight.
+    late: bool,
+    result: Result<pb::Timing, tonic::Code>,
+}
+
+#[derive(Serialize)]
+struct Percentiles {
+    p50_ms: f64,
+    p90_ms: f64,
+    p99_ms: f64,
+    max_ms: f64,
+    mean_ms: f64,
+    samples: u64,
+}
+
+impl Percentiles {
+    fn of(h: &Histogram<u64>) -> Self {
+        let ms = |us: u64| us as f64 / 1e3;
+        Percentiles {
+            p50_ms: ms(h.value_at_quantile(0.5)),
+            p90_ms: ms(h.value_at_quantile(0.9)),
+            p99_ms: ms(h.value_at_quantile(0.99)),
+            max_ms: ms(h.max()),
+            mean_ms: h.mean() / 1e3,
+            samples: h.len(),
+        }
+    }
+}
+
+#[derive(Serialize)]
+struct Report {
+    label: String,
+    endpoint: String,
+    model: String,
+    rpc: &'static str,
+    mode: &'static str,
+    target_rate: Option<f64>,
+    achieved_rate: f64,
+    concurrency: usize,
+    connections: usize,
+    image: String,
+    sent: usize,
+    measured: usize,
+    ok: usize,
+    errors: BTreeMap<String, usize>,
+    late_starts: usize,
+    wall_secs: f64,
+    latency: Percentiles,
+    service_time: Percentiles,
+    server_total: Percentiles,
+    server_inference: Percentiles,
+    server_queue: Percentiles,
+    /// Total minus inference: everything the server adds, queueing included.
+    server_overhead: Percentiles,
+    /// Total minus inference minus queueing: decoding, preprocessing, transport, encoding.
+    server_overhead_unqueued: Percentiles,
+    mean_batch_size: f64,
+    max_batch_size: u32,
+}
+
+fn histogram() -> anyhow::Result<Histogram<u64>> {
+    Histogram::new_with_bounds(1, MAX_TRACKED_US, HISTOGRAM_DIGITS).context("histogram bounds")
+}
+
+fn micros(d: Duration) -> u64 {
+    u64::try_from(d.as_micros()).unwrap_or(u64::MAX).clamp(1, MAX_TRACKED_US)
+}
+
+fn is_loopback(endpoint: &str) -> bool {
+    let rest = endpoint.split_once("://").map_or(endpoint, |(_, r)| r);
+    let host_port = rest.split('/').next().unwrap_or(rest);
+    let host = if let Some(v6) = host_port.strip_prefix('[') {
+        v6.split(']').next().unwrap_or("")
+    } else {
+        host_port.rsplit_once(':').map_or(host_port, |(h, _)| h)
+    };
+    host == "localhost" || host.parse::<std::net::IpAddr>().is_ok_and(|ip| ip.is_loopback())
+}
+
+/// A deterministic test pattern, different per camera.
+fn pattern(width: u32, height: u32, seed: u8) -> image::RgbImage {
+    image::RgbImage::from_fn(width, height, |x, y| {
+        image::Rgb([(x as u8).wrapping_add(seed), (y as u8).wrapping_mul(3), ((x ^ y) as u8).wrapping_add(seed * 7)])
+    })
+}
+
+fn build_request(args: &Args, info: &pb::ModelInfo) -> anyhow::Result<(pb::PredictRequest, String)> {
+    let mut obs = a4a_client::Observation::new();
+    let mut described = Vec::new();
+    for (i, cam) in info.cameras.iter().enumerate() {
+        if args.required_cameras_only && !cam.required {
+            continue;
+        }
+        let (w, h) = (args.image_width.unwrap_or(cam.width), args.image_height.unwrap_or(cam.height));
+        let img = pattern(w, h, i as u8);
+        obs = match args.images {
+            ImageMode::Raw => obs.image(&cam.name, &img),
+            ImageMode::Jpeg => obs.jpeg_from(&cam.name, &img, a4a_client::DEFAULT_JPEG_QUALITY)?,
+        };
+        described.push(format!("{}:{w}x{h}", cam.name));
+    }
+    let state: Vec<f32> = (0..info.state_dim).map(|i| 0.1 * i as f32).collect();
+    obs = obs.state(state).instruction(INSTRUCTION);
+    let mode = if args.images == ImageMode::Raw { "raw" } else { "jpeg" };
+    let request = a4a_client::PredictOptions::default().request(&info.name, obs);
+    Ok((request, format!("{mode} {}", described.join(" "))))
+}
+
+async fn call(
+    client: &Client,
+    request: pb::PredictRequest,
+    stream: bool,
+    timeout: Option<Duration>,
+) -> Result<pb::Timing, tonic::Code> {
+    let mut raw = client.raw();
+    let mut req = tonic::Request::new(request);
+    if let Some(t) = timeout {
+        req.set_timeout(t);
+    }
+    if !stream {
+        let resp = raw.predict(req).await.map_err(|s| s.code())?.into_inner();
+        return resp.timing.ok_or(tonic::Code::Internal);
+    }
+    let mut messages = raw.predict_stream(req).await.map_err(|s| s.code())?.into_inner();
+    loop {
+        match messages.message().await.map_err(|s| s.code())? {
+            Some(msg) if msg.timing.is_some() => return msg.timing.ok_or(tonic::Code::Internal),
+            Some(_) => {}
+            None => return Err(tonic::Code::Internal),
+        }
+    }
+}
+
+#[tokio::main]
+async fn main() -> anyhow::Result<()> {
+    let args = Args::parse();
+    if !args.allow_remote && !is_loopback(&args.endpoint) {
+        bail!("{} is not a loopback address; pass --allow-remote to load another host", args.endpoint);
+    }
+    if args.concurrency == 0 || args.requests == 0 {
+        bail!("--concurrency and --requests must be at least 1");
+    }
+    let rate_ok = args.rate.is_finite() && args.rate >= 0.0;
+    if !rate_ok {
+        bail!("--rate must be a number >= 0");
+    }
+    if !(args.duration_secs.is_finite() && args.duration_secs > 0.0) {
+        bail!("--duration-secs must be > 0");
+    }
+    let connections = args.connections.unwrap_or(args.concurrency.min(64)).max(1);
+    let mut clients = Vec::with_capacity(connections);
+    for _ in 0..connections {
+        clients.push(
+            Client::connect(args.endpoint.clone()).await.with_context(|| format!("connecting to {}", args.endpoint))?,
+        );
+    }
+    let info = match &args.model {
+        Some(name) => clients[0].model_info(name).await?,
+        None => clients[0].list_models().await?.into_iter().next().context("the server lists no model")?,
+    };
+    let (request, image) = build_request(&args, &info)?;
+    let timeout = (args.timeout_ms > 0).then(|| Duration::from_millis(args.timeout_ms));
+
+    let (tx, mut rx) = mpsc::unbounded_channel::<Sample>();
+    let t0 = Instant::now();
+    let stop_at = t0 + Duration::from_secs_f64(args.duration_secs);
+    let sender = {
+        let args = args.clone();
+        tokio::spawn(async move {
+            if args.rate > 0.0 {
+                open_loop(&args, clients, request, timeout, tx, t0, stop_at).await
+            } else {
+                closed_loop(&args, clients, request, timeout, tx, stop_at).await
+            }
+        })
+    };
+
+    let mut samples = Vec::with_capacity(args.requests);
+    while let Some(s) = rx.recv().await {
+        samples.push(s);
+    }
+    let sent = sender.await.context("sender task")?;
+    debug_assert_eq!(sent, samples.len(), "every request sent is answered or fails");
+    let wall = t0.elapsed();
+    let report = summarize(&args, &info.name, image, connections, sent, samples, wall)?;
+    print_table(&report);
+    match args.json.as_deref() {
+        Some("-") => println!("{}", serde_json::to_string_pretty(&report)?),
+        Some(path) => std::fs::write(path, serde_json::to_string_pretty(&report)? + "\n")
+            .with_context(|| format!("writing {path}"))?,
+        None => {}
+    }
+    Ok(())
+}
+
+/// Sends request i at `t0 + i / rate`, at most `concurrency` in flight; returns how many were sent.
+async fn open_loop(
+    args: &Args,
+    clients: Vec<Client>,
+    request: pb::PredictRequest,
+    timeout: Option<Duration>,
+    tx: mpsc::UnboundedSender<Sample>,
+    t0: Instant,
+    stop_at: Instant,
+) -> usize {
+    let permits = Arc::new(Semaphore::new(args.concurrency));
+    let interval = Duration::from_secs_f64(1.0 / args.rate);
+    let mut sent = 0;
+    for index in 0..args.requests {
+        let intended = t0 + interval.mul_f64(index as f64);
+        if intended >= stop_at {
+            break;
+        }
+        tokio::time::sleep_until(intended.into()).await;
+        let late = permits.available_permits() == 0;
+        let Ok(permit) = Arc::clone(&permits).acquire_owned().await else { break };
+        let client = clients[index % clients.len()].clone();
+        let (request, tx, stream) = (request.clone(), tx.clone(), args.stream);
+        tokio::spawn(async move {
+            let sent = Instant::now();
+            let result = call(&client, request, stream, timeout).await;
+            let _ = tx.send(Sample { index, intended, sent, done: Instant::now(), late, result });
+            drop(permit);
+        });
+        sent += 1;
+    }
+    sent
+}
+
+/// `concurrency` clients, each sending its next request when the previous one returns.
+async fn closed_loop(
+    args: &Args,
+    clients: Vec<Client>,
+    request: pb::PredictRequest,
+    timeout: Option<Duration>,
+    tx: mpsc::UnboundedSender<Sample>,
+    stop_at: Instant,
+) -> usize {
+    use std::sync::atomic::{AtomicUsize, Ordering};
+    let next = Arc::new(AtomicUsize::new(0));
+    let issued = Arc::new(AtomicUsize::new(0));
+    let total = args.requests;
+    let mut workers = Vec::with_capacity(args.concurrency);
+    for w in 0..args.concurrency {
+        let client = clients[w % clients.len()].clone();
+        let (request, tx, stream) = (request.clone(), tx.clone(), args.stream);
+        let (next, issued) = (Arc::clone(&next), Arc::clone(&issued));
+        workers.push(tokio::spawn(async move {
+            loop {
+                let index = next.fetch_add(1, Ordering::Relaxed);
+                if index >= total || Instant::now() >= stop_at {
+                    break;
+                }
+                issued.fetch_add(1, Ordering::Relaxed);
+                let sent = Instant::now();
+                let result = call(&client, request.clone(), stream, timeout).await;
+                let _ = tx.send(Sample { index, intended: sent, sent, done: Instant::now(), late: false, result });
+            }
+        }));
+    }
+    drop(tx);
+    for w in workers {
+        let _ = w.await;
+    }
+    issued.load(Ordering::Relaxed)
+}
+
+fn summarize(
+    args: &Args,
+    model: &str,
+    image: String,
+    connections: usize,
+    sent: usize,
+    mut samples: Vec<Sample>,
+    wall: Duration,
+) -> anyhow::Result<Report> {
+    samples.sort_by_key(|s| s.index);
+    let measured: Vec<&Sample> = samples.iter().filter(|s| s.index >= args.warmup).collect();
+    let (mut latency, mut service) = (histogram()?, histogram()?);
+    let (mut total, mut inference, mut queue) = (histogram()?, histogram()?, histogram()?);
+    let (mut overhead, mut own) = (histogram()?, histogram()?);
+    let mut errors = BTreeMap::new();
+    let (mut ok, mut late, mut batch_sum, mut max_batch) = (0usize, 0usize, 0u64, 0u32);
+    for s in &measured {
+        late += usize::from(s.late);
+        match &s.result {
+            Ok(t) => {
+                ok += 1;
+                latency.record(micros(s.done.duration_since(s.intended)))?;
+                service.record(micros(s.done.duration_since(s.sent)))?;
+                total.record(t.total_us.clamp(1, MAX_TRACKED_US))?;
+                inference.record(t.inference_us.clamp(1, MAX_TRACKED_US))?;
+                queue.record(t.queue_us.clamp(1, MAX_TRACKED_US))?;
+                overhead.record(t.total_us.saturating_sub(t.inference_us).clamp(1, MAX_TRACKED_US))?;
+                let busy = t.inference_us + t.queue_us;
+                own.record(t.total_us.saturating_sub(busy).clamp(1, MAX_TRACKED_US))?;
+                batch_sum += u64::from(t.batch_size);
+                max_batch = max_batch.max(t.batch_size);
+            }
+            Err(code) => *errors.entry(a4a_proto::code_name(*code).to_string()).or_insert(0) += 1,
+        }
+    }
+    let window = match (measured.first(), measured.iter().map(|s| s.done).max()) {
+        (Some(first), Some(last)) => last.duration_since(first.intended).as_secs_f64(),
+        _ => 0.0,
+    };
+    Ok(Report {
+        label: args.label.clone(),
+        endpoint: args.endpoint.clone(),
+        model: model.to_string(),
+        rpc: if args.stream { "PredictStream" } else { "Predict" },
+        mode: if args.rate > 0.0 { "open-loop" } else { "closed-loop" },
+        target_rate: (args.rate > 0.0).then_some(args.rate),
+        achieved_rate: if window > 0.0 { ok as f64 / window } else { 0.0 },
+        concurrency: args.concurrency,
+        connections,
+        image,
+        sent,
+        measured: measured.len(),
+        ok,
+        errors,
+        late_starts: late,
+        wall_secs: wall.as_secs_f64(),
+        latency: Percentiles::of(&latency),
+        service_time: Percentiles::of(&service),
+        server_total: Percentiles::of(&total),
+        server_inference: Percentiles::of(&inference),
+        server_queue: Percentiles::of(&queue),
+        server_overhead: Percentiles::of(&overhead),
+        server_overhead_unqueued: Percentiles::of(&own),
+        mean_batch_size: if ok > 0 { batch_sum as f64 / ok as f64 } else { 0.0 },
+        max_batch_size: max_batch,
+    })
+}
+
+fn print_table(r: &Report) {
+    println!("a4a-loadtest {} {} on {} ({}, {})", r.rpc, r.model, r.endpoint, r.mode, r.image);
+    let target = r.target_rate.map_or("closed loop".to_string(), |t| format!("{t:.1}/s"));
+    println!(
+        "  rate      target {target}, achieved {:.1}/s   concurrency {}   connections {}",
+        r.achieved_rate, r.concurrency, r.connections
+    );
+    println!(
+        "  requests  sent {}, measured {} (after warm-up), ok {}, late starts {}, wall {:.1} s",
+        r.sent, r.measured, r.ok, r.late_starts, r.wall_secs
+    );
+    if !r.errors.is_empty() {
+        let list: Vec<String> = r.errors.iter().map(|(k, v)| format!("{k} {v}")).collect();
+        println!("  errors    {}", list.join(", "));
+    }
+    println!("  batch     mean {:.2}, max {}", r.mean_batch_size, r.max_batch_size);
+    println!("  {:<36} {:>9} {:>9} {:>9} {:>9}", "ms", "p50", "p90", "p99", "max");
+    for (name, p) in [
+        ("latency (from intended send)", &r.latency),
+        ("service time (from actual send)", &r.service_time),
+        ("server total", &r.server_total),
+        ("server queue", &r.server_queue),
+        ("server inference", &r.server_inference),
+        ("server overhead (total - inference)", &r.server_overhead),
+        ("  of which not queueing", &r.server_overhead_unqueued),
+    ] {
+        println!("  {name:<36} {:>9.3} {:>9.3} {:>9.3} {:>9.3}", p.p50_ms, p.p90_ms, p.p99_ms, p.max_ms);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn loopback_endpoints() {
+        for ok in
+            ["http://127.0.0.1:50051", "127.0.0.1:1", "http://localhost:9", "http://[::1]:50051", "http://127.0.0.2:5"]
+        {
+            assert!(is_loopback(ok), "{ok}");
+        }
+        for remote in ["http://10.0.0.1:50051", "http://example.invalid:80", "http://[2001:db8::1]:1"] {
+            assert!(!is_loopback(remote), "{remote}");
+        }
+    }
+
+    #[test]
+    fn percentiles_come_from_the_histogram() {
+        let mut h = histogram().expect("bounds");
+        for v in 1..=100u64 {
+            h.record(v * 1000).expect("in range");
+        }
+        let p = Percentiles::of(&h);
+        assert!((p.p50_ms - 50.0).abs() < 0.1, "{}", p.p50_ms);
+        assert!((p.p99_ms - 99.0).abs() < 0.1, "{}", p.p99_ms);
+        assert!((p.max_ms - 100.0).abs() < 0.1, "{}", p.max_ms);
+    }
+}
