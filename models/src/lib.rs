@@ -4,9 +4,11 @@
 //! Synchronous and free of any networking: the server drives [`Policy`] from one model thread
 //! per loaded model. See `docs/architecture.md` for how the pieces fit.
 
+pub mod affordance;
 pub mod batch_io;
 pub mod checkpoint;
 pub mod error;
+pub mod geometry;
 pub mod nn;
 pub mod policies;
 pub mod policy;
