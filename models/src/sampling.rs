@@ -17,6 +17,13 @@ pub fn gaussian(seed: Option<u64>, n: usize) -> Vec<f32> {
     (0..n).map(|_| rng.sample::<f32, _>(StandardNormal)).collect()
 }
 
+/// `n` floats uniform in `[-bound, bound)` from `seed`: PyTorch's default `nn.Linear` init
+/// draws weight and bias this way with `bound = 1/√fan_in` (Kaiming-uniform with `a = √5`).
+pub fn uniform(seed: u64, n: usize, bound: f32) -> Vec<f32> {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    (0..n).map(|_| rng.random_range(-bound..bound)).collect()
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -30,5 +37,15 @@ mod tests {
         let var = a.iter().map(|x| (x - mean).powi(2)).sum::<f32>() / a.len() as f32;
         assert!(mean.abs() < 0.03, "mean {mean}");
         assert!((var - 1.0).abs() < 0.05, "var {var}");
+    }
+
+    #[test]
+    fn uniform_is_reproducible_and_bounded() {
+        let a = uniform(3, 10_000, 0.25);
+        assert_eq!(a, uniform(3, 10_000, 0.25));
+        assert!(a.iter().all(|x| (-0.25..0.25).contains(x)));
+        let var = a.iter().map(|x| x * x).sum::<f32>() / a.len() as f32;
+        // Uniform on [-b, b): variance b²/3.
+        assert!((var - 0.25 * 0.25 / 3.0).abs() < 1e-3, "var {var}");
     }
 }

@@ -3,6 +3,7 @@
 use clap::{Parser, Subcommand};
 
 mod predict;
+mod transfer;
 
 /// The a4a inference server.
 #[derive(Parser)]
@@ -16,6 +17,8 @@ struct Cli {
 enum Command {
     /// Run a model on a safetensors batch of LeRobot-named inputs and write the outputs.
     Predict(predict::PredictArgs),
+    /// Turn a stage-one (affordance) checkpoint into the stage-two initialisation, natively.
+    Transfer(transfer::TransferArgs),
 }
 
 fn main() -> anyhow::Result<()> {
@@ -25,5 +28,6 @@ fn main() -> anyhow::Result<()> {
         .init();
     match Cli::parse().command {
         Command::Predict(args) => predict::run(args),
+        Command::Transfer(args) => transfer::run(args),
     }
 }

@@ -1,0 +1,436 @@
+//! `a4a-server transfer`: turns a stage-one (affordance) checkpoint into the stage-two
+//! initialisation in the family's native format, for the reference code to finetune
+//! (`docs/model-formats.md`, "What `a4a-server transfer` writes").
+//!
+//! Shared tensors are copied byte for byte in their stored dtype, the point interfaces are
+//! dropped, the native state/action interfaces are initialised as the reference initialises
+//! them, and `config.json` loses its `a4a` block and nothing else. Other files are copied.
+
+use std::collections::{BTreeMap, HashMap};
+use std::io::Read;
+use std::path::{Path, PathBuf};
+
+use a4a_models::Family;
+use a4a_models::affordance::{A4A_KEY, A4aConfig};
+use a4a_models::checkpoint::read_json;
+use anyhow::{Context, anyhow, bail};
+use candle_core::safetensors::MmapedSafetensors;
+use clap::Args;
+use safetensors::tensor::{Dtype, TensorView};
+
+/// LeRobot's single weights file.
+const LEROBOT_WEIGHTS: &str = "model.safetensors";
+/// LeRobot's default `max_state_dim` / `max_action_dim` when a config omits them.
+const LEROBOT_DEFAULT_MAX_DIM: usize = 32;
+/// Stage-one interfaces of π0/π0.5 (without the `model.` prefix).
+const PI_POINT_INTERFACES: [&str; 3] = ["point_state_proj", "residual_in_proj", "residual_out_proj"];
+/// Stage-two interfaces of π0/π0.5 that must not already exist in a stage-one file.
+const PI_NATIVE_INTERFACES: [&str; 3] = ["state_proj", "action_in_proj", "action_out_proj"];
+/// Mixes `--seed` into per-tensor seeds (the 64-bit golden ratio), so tensors get unrelated streams.
+const SEED_MIX: u64 = 0x9E37_79B9_7F4A_7C15;
+
+/// Arguments of `a4a-server transfer`.
+#[derive(Args, Debug)]
+pub struct TransferArgs {
+    /// Stage-one checkpoint directory (its config.json has an `a4a` block).
+    #[arg(long)]
+    from: PathBuf,
+    /// Output directory; created, and must be empty if it exists.
+    #[arg(long)]
+    to: PathBuf,
+    /// Seed of the fresh initialisation of the native interfaces.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+}
+
+/// What a transfer did.
+#[derive(Debug)]
+pub struct Report {
+    /// The checkpoint's family.
+    pub family: Family,
+    /// Tensors copied unchanged.
+    pub copied: usize,
+    /// Point-interface tensors left out.
+    pub dropped: Vec<String>,
+    /// Freshly initialised tensors and their shapes.
+    pub initialised: Vec<(String, Vec<usize>)>,
+}
+
+/// Runs the command.
+pub fn run(args: TransferArgs) -> anyhow::Result<()> {
+    let report = transfer(&args.from, &args.to, args.seed)?;
+    tracing::info!(
+        family = %report.family,
+        copied = report.copied,
+        dropped = ?report.dropped,
+        initialised = ?report.initialised.iter().map(|(k, _)| k.as_str()).collect::<Vec<_>>(),
+        out = %args.to.display(),
+        "transferred"
+    );
+    Ok(())
+}
+
+/// Writes the stage-two initialisation of the stage-one checkpoint `from` into `to`.
+pub fn transfer(from: &Path, to: &Path, seed: u64) -> anyhow::Result<Report> {
+    let config_path = from.join("config.json");
+    let mut config: serde_json::Value = read_json(&config_path)?;
+    let a4a = A4aConfig::from_config(&config, &config_path)?
+        .ok_or_else(|| anyhow!("{}: no `{A4A_KEY}` block, so not a stage-one checkpoint", config_path.display()))?;
+    let family = a4a_models::policies::detect(from)?;
+    if !matches!(family, Family::Pi0 | Family::Pi05) {
+        bail!("transfer of {family} checkpoints is not implemented yet");
+    }
+    prepare_output(from, to)?;
+    let report = transfer_lerobot(from, to, &config, &a4a, family, seed)?;
+    if let Some(obj) = config.as_object_mut() {
+        obj.remove(A4A_KEY);
+    }
+    let text = serde_json::to_string_pretty(&config)?;
+    std::fs::write(to.join("config.json"), text + "\n").with_context(|| format!("writing {}", to.display()))?;
+    copy_tree(from, to, &["config.json", LEROBOT_WEIGHTS])?;
+    Ok(report)
+}
+
+/// π0 / π0.5: one `model.safetensors`, keys with or without the `model.` prefix.
+fn transfer_lerobot(
+    from: &Path,
+    to: &Path,
+    config: &serde_json::Value,
+    a4a: &A4aConfig,
+    family: Family,
+    seed: u64,
+) -> anyhow::Result<Report> {
+    let path = from.join(LEROBOT_WEIGHTS);
+    // SAFETY: read-only mapping of a checkpoint nobody is expected to truncate meanwhile.
+    let st = unsafe { MmapedSafetensors::new(&path) }.with_context(|| format!("opening {}", path.display()))?;
+    let names: Vec<String> = st.tensors().into_iter().map(|(n, _)| n).collect();
+    let prefix = if names.iter().any(|n| n == "model.residual_in_proj.weight") { "model." } else { "" };
+    let shape = |module: &str, param: &str| -> anyhow::Result<Vec<usize>> {
+        let key = format!("{prefix}{module}.{param}");
+        let view = st.get(&key).map_err(|_| anyhow!("{}: missing tensor `{key}`", path.display()))?;
+        Ok(view.shape().to_vec())
+    };
+    let expect = |module: &str, param: &str, want: &[usize]| -> anyhow::Result<()> {
+        let found = shape(module, param)?;
+        if found != want {
+            bail!("{}: tensor `{prefix}{module}.{param}` has shape {found:?}, expected {want:?}", path.display());
+        }
+        Ok(())
+    };
+    let w_e = *shape("residual_in_proj", "weight")?.first().unwrap_or(&0);
+    let residual = a4a.residual_dim();
+    expect("residual_in_proj", "weight", &[w_e, residual])?;
+    expect("residual_in_proj", "bias", &[w_e])?;
+    expect("residual_out_proj", "weight", &[residual, w_e])?;
+    expect("residual_out_proj", "bias", &[residual])?;
+    let w_p = *shape("point_state_proj", "weight")?.first().unwrap_or(&0);
+    expect("point_state_proj", "weight", &[w_p, a4a.point_state_len()])?;
+    expect("point_state_proj", "bias", &[w_p])?;
+    for module in PI_NATIVE_INTERFACES {
+        let stem = format!("{prefix}{module}.");
+        if let Some(key) = names.iter().find(|n| n.starts_with(&stem)) {
+            bail!("{}: a stage-one checkpoint must not contain the stage-two tensor `{key}`", path.display());
+        }
+    }
+
+    let dim = |key: &str| -> anyhow::Result<usize> {
+        match config.get(key) {
+            None => Ok(LEROBOT_DEFAULT_MAX_DIM),
+            Some(v) => v.as_u64().map(|d| d as usize).ok_or_else(|| anyhow!("config.json: `{key}` is not a count")),
+        }
+    };
+    let (max_state, max_action) = (dim("max_state_dim")?, dim("max_action_dim")?);
+    // (module, out, in): nn.Linear(in, out), initialised by PyTorch's default.
+    let mut fresh: Vec<(&str, usize, usize)> = Vec::new();
+    if family == Family::Pi0 {
+        fresh.push(("state_proj", w_e, max_state));
+    }
+    fresh.push(("action_in_proj", w_e, max_action));
+    fresh.push(("action_out_proj", max_action, w_e));
+
+    let mut owned: Vec<(String, Vec<usize>, Vec<u8>)> = Vec::new();
+    for (module, out_dim, in_dim) in fresh {
+        let bound = 1.0 / (in_dim as f32).sqrt();
+        for (param, shape) in [("weight", vec![out_dim, in_dim]), ("bias", vec![out_dim])] {
+            let n: usize = shape.iter().product();
+            let tensor_seed = seed.wrapping_mul(SEED_MIX).wrapping_add(owned.len() as u64);
+            let values = a4a_models::sampling::uniform(tensor_seed, n, bound);
+            owned.push((
+                format!("{prefix}{module}.{param}"),
+                shape,
+                values.iter().flat_map(|v| v.to_le_bytes()).collect(),
+            ));
+        }
+    }
+
+    let dropped: Vec<String> = names
+        .iter()
+        .filter(|n| PI_POINT_INTERFACES.iter().any(|m| n.starts_with(&format!("{prefix}{m}."))))
+        .cloned()
+        .collect();
+    let mut views: BTreeMap<String, TensorView<'_>> = BTreeMap::new();
+    for name in names.iter().filter(|n| !dropped.contains(n)) {
+        views.insert(name.clone(), st.get(name).with_context(|| format!("{}: {name}", path.display()))?);
+    }
+    let copied = views.len();
+    for (name, shape, bytes) in &owned {
+        views.insert(name.clone(), TensorView::new(Dtype::F32, shape.clone(), bytes)?);
+    }
+    let metadata = read_metadata(&path)?;
+    let out = to.join(LEROBOT_WEIGHTS);
+    safetensors::serialize_to_file(views, metadata, &out).with_context(|| format!("writing {}", out.display()))?;
+    Ok(Report {
+        family,
+        copied,
+        dropped,
+        initialised: owned.into_iter().map(|(name, shape, _)| (name, shape)).collect(),
+    })
+}
+
+/// The `__metadata__` of a safetensors file (LeRobot writes `{"format": "pt"}`), read from the
+/// header alone.
+fn read_metadata(path: &Path) -> anyhow::Result<Option<HashMap<String, String>>> {
+    let mut file = std::fs::File::open(path).with_context(|| format!("opening {}", path.display()))?;
+    let mut len = [0u8; 8];
+    file.read_exact(&mut len).with_context(|| format!("{}: reading the header length", path.display()))?;
+    let len = usize::try_from(u64::from_le_bytes(len))?;
+    let mut header = vec![0u8; len];
+    file.read_exact(&mut header).with_context(|| format!("{}: reading the header", path.display()))?;
+    let header: serde_json::Value =
+        serde_json::from_slice(&header).with_context(|| format!("{}: header", path.display()))?;
+    Ok(header.get("__metadata__").and_then(|m| serde_json::from_value(m.clone()).ok()))
+}
+
+fn prepare_output(from: &Path, to: &Path) -> anyhow::Result<()> {
+    if to.exists() {
+        if std::fs::canonicalize(to)? == std::fs::canonicalize(from)? {
+            bail!("--to must differ from --from");
+        }
+        if std::fs::read_dir(to)?.next().is_some() {
+            bail!("{}: output directory is not empty", to.display());
+        }
+    }
+    std::fs::create_dir_all(to).with_context(|| format!("creating {}", to.display()))
+}
+
+/// Copies every file and folder of `from` into `to` except the names in `skip` (top level).
+fn copy_tree(from: &Path, to: &Path, skip: &[&str]) -> anyhow::Result<()> {
+    for entry in std::fs::read_dir(from).with_context(|| format!("reading {}", from.display()))? {
+        let entry = entry?;
+        let name = entry.file_name();
+        if skip.iter().any(|s| name == *s) {
+            continue;
+        }
+        let (src, dst) = (entry.path(), to.join(&name));
+        if entry.file_type()?.is_dir() {
+            std::fs::create_dir_all(&dst)?;
+            copy_tree(&src, &dst, &[])?;
+        } else {
+            std::fs::copy(&src, &dst).with_context(|| format!("copying {}", src.display()))?;
+        }
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use safetensors::SafeTensors;
+
+    const N: usize = 4;
+    const C: usize = 2;
+    const H: usize = 3;
+    const W_E: usize = 8;
+    const W_V: usize = 12;
+
+    fn a4a_block() -> serde_json::Value {
+        serde_json::json!({
+            "format_version": 1, "stage": "affordance", "num_points": N, "context_frames": C, "horizon": H,
+            "frame": "camera", "point_stats": {"mean": [0, 0, 0.8], "std": [0.2, 0.2, 0.3]},
+            "residual_stats": {"normalization": "mean_std", "mean": [0, 0, 0], "std": [0.01, 0.01, 0.01]}
+        })
+    }
+
+    fn f32_bytes(n: usize, start: f32) -> Vec<u8> {
+        (0..n).flat_map(|i| (start + i as f32 * 0.5).to_le_bytes()).collect()
+    }
+
+    /// A tiny stage-one directory: a few backbone tensors (F32 and BF16), the point interfaces.
+    fn stage_one(dir: &Path, family: &str, prefix: &str, extra: &[(&str, Vec<usize>)]) {
+        std::fs::create_dir_all(dir.join("sub")).unwrap();
+        let w_p = if family == "pi05" { W_V } else { W_E };
+        let config = serde_json::json!({
+            "type": family, "max_state_dim": 6, "max_action_dim": 5, "chunk_size": 10, "a4a": a4a_block(),
+            "tokenizer_max_length": 48
+        });
+        std::fs::write(dir.join("config.json"), serde_json::to_string(&config).unwrap()).unwrap();
+        std::fs::write(dir.join("policy_preprocessor.json"), "{\"steps\": []}").unwrap();
+        std::fs::write(dir.join("sub/notes.txt"), "kept").unwrap();
+        let mut tensors: Vec<(String, Dtype, Vec<usize>, Vec<u8>)> = vec![
+            (
+                format!("{prefix}paligemma_with_expert.gemma_expert.model.norm.weight"),
+                Dtype::F32,
+                vec![W_E],
+                f32_bytes(W_E, 1.0),
+            ),
+            (
+                format!("{prefix}paligemma_with_expert.paligemma.lm_head.weight"),
+                Dtype::BF16,
+                vec![3, 2],
+                vec![1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12],
+            ),
+            (
+                format!("{prefix}action_time_mlp_in.weight"),
+                Dtype::F32,
+                vec![W_E, 2 * W_E],
+                f32_bytes(2 * W_E * W_E, -3.0),
+            ),
+            (
+                format!("{prefix}point_state_proj.weight"),
+                Dtype::F32,
+                vec![w_p, N * (3 * C + 1)],
+                f32_bytes(w_p * N * (3 * C + 1), 0.0),
+            ),
+            (format!("{prefix}point_state_proj.bias"), Dtype::F32, vec![w_p], f32_bytes(w_p, 0.0)),
+            (format!("{prefix}residual_in_proj.weight"), Dtype::F32, vec![W_E, N * 3], f32_bytes(W_E * N * 3, 0.0)),
+            (format!("{prefix}residual_in_proj.bias"), Dtype::F32, vec![W_E], f32_bytes(W_E, 0.0)),
+            (format!("{prefix}residual_out_proj.weight"), Dtype::F32, vec![N * 3, W_E], f32_bytes(W_E * N * 3, 0.0)),
+            (format!("{prefix}residual_out_proj.bias"), Dtype::F32, vec![N * 3], f32_bytes(N * 3, 0.0)),
+        ];
+        for (name, shape) in extra {
+            let n = shape.iter().product();
+            tensors.retain(|(k, ..)| k != name);
+            tensors.push((name.to_string(), Dtype::F32, shape.clone(), f32_bytes(n, 0.0)));
+        }
+        let views: Vec<(String, TensorView<'_>)> =
+            tensors.iter().map(|(k, d, s, b)| (k.clone(), TensorView::new(*d, s.clone(), b).unwrap())).collect();
+        let meta = HashMap::from([("format".to_string(), "pt".to_string())]);
+        safetensors::serialize_to_file(views, Some(meta), &dir.join(LEROBOT_WEIGHTS)).unwrap();
+    }
+
+    fn tmp(name: &str) -> PathBuf {
+        let dir = std::env::temp_dir().join(format!("a4a-transfer-{}-{name}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        dir
+    }
+
+    #[test]
+    fn pi0_transfer_copies_drops_and_initialises() {
+        let root = tmp("pi0");
+        let (from, to) = (root.join("stage1"), root.join("stage2"));
+        stage_one(&from, "pi0", "model.", &[]);
+        let report = transfer(&from, &to, 0).unwrap();
+        assert_eq!(report.family, Family::Pi0);
+        assert_eq!((report.copied, report.dropped.len()), (3, 6));
+
+        let src_bytes = std::fs::read(from.join(LEROBOT_WEIGHTS)).unwrap();
+        let out_bytes = std::fs::read(to.join(LEROBOT_WEIGHTS)).unwrap();
+        let (src, out) = (SafeTensors::deserialize(&src_bytes).unwrap(), SafeTensors::deserialize(&out_bytes).unwrap());
+        let mut names: Vec<&str> = out.names();
+        names.sort();
+        assert_eq!(
+            names,
+            [
+                "model.action_in_proj.bias",
+                "model.action_in_proj.weight",
+                "model.action_out_proj.bias",
+                "model.action_out_proj.weight",
+                "model.action_time_mlp_in.weight",
+                "model.paligemma_with_expert.gemma_expert.model.norm.weight",
+                "model.paligemma_with_expert.paligemma.lm_head.weight",
+                "model.state_proj.bias",
+                "model.state_proj.weight",
+            ]
+        );
+        for kept in ["model.action_time_mlp_in.weight", "model.paligemma_with_expert.paligemma.lm_head.weight"] {
+            let (a, b) = (src.tensor(kept).unwrap(), out.tensor(kept).unwrap());
+            assert_eq!((a.dtype(), a.shape(), a.data()), (b.dtype(), b.shape(), b.data()), "{kept}");
+        }
+        for (name, shape, fan_in) in [
+            ("model.state_proj.weight", vec![W_E, 6], 6),
+            ("model.state_proj.bias", vec![W_E], 6),
+            ("model.action_in_proj.weight", vec![W_E, 5], 5),
+            ("model.action_out_proj.weight", vec![5, W_E], W_E),
+            ("model.action_out_proj.bias", vec![5], W_E),
+        ] {
+            let t = out.tensor(name).unwrap();
+            assert_eq!((t.dtype(), t.shape()), (Dtype::F32, shape.as_slice()), "{name}");
+            let v: Vec<f32> = t.data().chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect();
+            let bound = 1.0 / (fan_in as f32).sqrt();
+            assert!(v.iter().all(|x| x.abs() <= bound), "{name}");
+            assert!(v.iter().any(|&x| x != v[0]), "{name} is constant");
+        }
+        let (_, meta) = SafeTensors::read_metadata(&out_bytes).unwrap();
+        assert_eq!(meta.metadata().as_ref().and_then(|m| m.get("format")).map(String::as_str), Some("pt"));
+
+        let config: serde_json::Value = read_json(&to.join("config.json")).unwrap();
+        let mut expected: serde_json::Value = read_json(&from.join("config.json")).unwrap();
+        expected.as_object_mut().unwrap().remove("a4a");
+        assert_eq!(config, expected);
+        assert_eq!(std::fs::read_to_string(to.join("sub/notes.txt")).unwrap(), "kept");
+        assert!(to.join("policy_preprocessor.json").is_file());
+
+        // Reproducible for a seed, different across seeds.
+        let again = root.join("again");
+        transfer(&from, &again, 0).unwrap();
+        assert_eq!(std::fs::read(again.join(LEROBOT_WEIGHTS)).unwrap(), out_bytes);
+        let other = root.join("other");
+        transfer(&from, &other, 1).unwrap();
+        assert_ne!(std::fs::read(other.join(LEROBOT_WEIGHTS)).unwrap(), out_bytes);
+        std::fs::remove_dir_all(&root).ok();
+    }
+
+    #[test]
+    fn pi05_transfer_without_prefix_has_no_state_proj() {
+        let root = tmp("pi05");
+        let (from, to) = (root.join("stage1"), root.join("stage2"));
+        stage_one(&from, "pi05", "", &[]);
+        let report = transfer(&from, &to, 3).unwrap();
+        assert_eq!(report.family, Family::Pi05);
+        let names: Vec<&str> = report.initialised.iter().map(|(k, _)| k.as_str()).collect();
+        assert_eq!(
+            names,
+            ["action_in_proj.weight", "action_in_proj.bias", "action_out_proj.weight", "action_out_proj.bias"]
+        );
+        assert_eq!(report.initialised[0].1, vec![W_E, 5]);
+        std::fs::remove_dir_all(&root).ok();
+    }
+
+    #[test]
+    fn transfer_refuses_what_it_cannot_do() {
+        let root = tmp("errors");
+        let check = |name: &str, extra: &[(&str, Vec<usize>)], needle: &str| {
+            let from = root.join(name);
+            stage_one(&from, "pi0", "model.", extra);
+            let err = format!("{:#}", transfer(&from, &root.join(format!("{name}-out")), 0).unwrap_err());
+            assert!(err.contains(needle), "{name}: {err}");
+        };
+        check(
+            "native",
+            &[("model.state_proj.weight", vec![W_E, 6])],
+            "must not contain the stage-two tensor `model.state_proj.weight`",
+        );
+        check(
+            "shape",
+            &[("model.residual_out_proj.weight", vec![N * 3 + 1, W_E])],
+            "has shape [13, 8], expected [12, 8]",
+        );
+        check("points", &[("model.point_state_proj.weight", vec![W_E, 5])], "expected [8, 28]");
+
+        let from = root.join("ok");
+        stage_one(&from, "pi0", "model.", &[]);
+        let busy = root.join("busy");
+        std::fs::create_dir_all(&busy).unwrap();
+        std::fs::write(busy.join("x"), "").unwrap();
+        assert!(format!("{:#}", transfer(&from, &busy, 0).unwrap_err()).contains("not empty"));
+        assert!(format!("{:#}", transfer(&from, &from, 0).unwrap_err()).contains("must differ"));
+
+        let mut config: serde_json::Value = read_json(&from.join("config.json")).unwrap();
+        config.as_object_mut().unwrap().remove("a4a");
+        std::fs::write(from.join("config.json"), config.to_string()).unwrap();
+        let err = format!("{:#}", transfer(&from, &root.join("plain-out"), 0).unwrap_err());
+        assert!(err.contains("no `a4a` block"), "{err}");
+        assert!(!root.join("plain-out").exists());
+        std::fs::remove_dir_all(&root).ok();
+    }
+}
