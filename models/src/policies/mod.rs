@@ -7,6 +7,8 @@ use candle_core::Device;
 use crate::error::{PolicyError, Result};
 use crate::policy::{Family, Policy};
 
+pub mod openvla;
+
 /// How to load a checkpoint directory.
 #[derive(Debug, Clone)]
 pub struct LoadOptions {
@@ -52,7 +54,10 @@ pub fn detect(dir: &Path) -> Result<Family> {
 }
 
 /// Loads any supported checkpoint directory.
-pub fn load(dir: &Path, _opts: &LoadOptions) -> Result<Box<dyn Policy>> {
+pub fn load(dir: &Path, opts: &LoadOptions) -> Result<Box<dyn Policy>> {
     let family = detect(dir)?;
-    Err(PolicyError::checkpoint(dir, format!("the {family} family is not implemented yet")))
+    match family {
+        Family::OpenVla | Family::OpenVlaOft => Ok(Box::new(openvla::load(dir, opts, family == Family::OpenVlaOft)?)),
+        _ => Err(PolicyError::checkpoint(dir, format!("the {family} family is not implemented yet"))),
+    }
 }

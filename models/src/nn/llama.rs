@@ -1,0 +1,496 @@
+//! Llama decoder (Touvron et al. 2023, "Llama 2: Open Foundation and Fine-Tuned Chat Models"), as
+//! `transformers` 4.40 `LlamaForCausalLM` computes it: RMSNorm, half-split rotary embeddings,
+//! SiLU-gated MLP, no biases.
+//!
+//! Batch-first and stateless: sequences of different lengths share a batch by left padding, each
+//! with its own positions and key mask, so that a batch equals its singles; the KV cache is an
+//! explicit argument owned by the caller. Attention is causal or fully bidirectional (OpenVLA-OFT).
+
+use candle_core::{DType, Device, Module, Result, Tensor};
+use candle_nn::{Embedding, Linear, RmsNorm, VarBuilder};
+use serde::Deserialize;
+
+/// Width of one attention head in every Llama-2 checkpoint; head counts follow from it when the
+/// config leaves them out.
+pub const LLAMA_HEAD_DIM: usize = 128;
+
+fn default_rms_norm_eps() -> f64 {
+    // LlamaConfig's default, which OpenVLA's saved `text_config` relies on (not Llama-2's 1e-5).
+    1e-6
+}
+
+fn default_rope_theta() -> f64 {
+    10_000.0
+}
+
+fn default_hidden_act() -> String {
+    "silu".into()
+}
+
+/// `LlamaConfig` as stored in `config.json` (or OpenVLA's `text_config`). Sizes left out are read
+/// from the tensor shapes; everything else falls back to the `transformers` defaults.
+#[derive(Debug, Clone, Deserialize)]
+pub struct LlamaConfig {
+    /// Rows of `embed_tokens` / `lm_head`.
+    pub vocab_size: Option<usize>,
+    /// Model width.
+    pub hidden_size: Option<usize>,
+    /// MLP width.
+    pub intermediate_size: Option<usize>,
+    /// Decoder layers.
+    pub num_hidden_layers: Option<usize>,
+    /// Query heads; default `hidden_size / 128`.
+    pub num_attention_heads: Option<usize>,
+    /// Key/value heads; default equal to the query heads.
+    pub num_key_value_heads: Option<usize>,
+    /// RMSNorm epsilon.
+    #[serde(default = "default_rms_norm_eps")]
+    pub rms_norm_eps: f64,
+    /// RoPE base.
+    #[serde(default = "default_rope_theta")]
+    pub rope_theta: f64,
+    /// MLP activation; only `silu` exists in Llama checkpoints.
+    #[serde(default = "default_hidden_act")]
+    pub hidden_act: String,
+    /// RoPE scaling; unsupported when set.
+    #[serde(default)]
+    pub rope_scaling: Option<serde_json::Value>,
+    /// Whether `lm_head` shares `embed_tokens`.
+    #[serde(default)]
+    pub tie_word_embeddings: bool,
+}
+
+/// The sizes of a loaded decoder.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct LlamaDims {
+    /// Vocabulary rows.
+    pub vocab_size: usize,
+    /// Model width.
+    pub hidden_size: usize,
+    /// MLP width.
+    pub intermediate_size: usize,
+    /// Decoder layers.
+    pub num_layers: usize,
+    /// Query heads.
+    pub num_heads: usize,
+    /// Key/value heads.
+    pub num_kv_heads: usize,
+    /// Per-head width.
+    pub head_dim: usize,
+}
+
+/// How the tokens of one call attend to each other.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum AttentionKind {
+    /// Each token sees itself and earlier tokens (OpenVLA).
+    Causal,
+    /// Every token sees every token (OpenVLA-OFT's parallel decoding).
+    Bidirectional,
+}
+
+/// Where the new tokens of one call sit: `pad_left[b]` leading slots of sequence `b` are padding,
+/// and `offset` slots are already in the cache. Slot `s` of sequence `b` has position
+/// `s - pad_left[b]`.
+#[derive(Debug, Clone)]
+pub struct SeqLayout {
+    /// Left padding per sequence, in slots.
+    pub pad_left: Vec<usize>,
+    /// Slots already in the KV cache.
+    pub offset: usize,
+    /// Causal or bidirectional.
+    pub kind: AttentionKind,
+}
+
+impl SeqLayout {
+    fn positions(&self, seq_len: usize) -> Vec<Vec<u32>> {
+        self.pad_left
+            .iter()
+            .map(|&pad| (0..seq_len).map(|t| (self.offset + t).saturating_sub(pad) as u32).collect())
+            .collect()
+    }
+
+    /// Additive mask `[B, 1, T, S]`, or `None` when every key is visible.
+    fn mask(&self, seq_len: usize, dev: &Device) -> Result<Option<Tensor>> {
+        let total = self.offset + seq_len;
+        let padded = self.pad_left.iter().any(|&p| p > 0);
+        if !padded && (self.kind == AttentionKind::Bidirectional || seq_len == 1) {
+            return Ok(None);
+        }
+        let b_sz = self.pad_left.len();
+        let mut m = vec![0f32; b_sz * seq_len * total];
+        for (b, &pad) in self.pad_left.iter().enumerate() {
+            for t in 0..seq_len {
+                let q = self.offset + t;
+                for s in 0..total {
+                    let visible = s >= pad && (self.kind == AttentionKind::Bidirectional || s <= q);
+                    // A padding query sees itself only, which keeps its row finite.
+                    if !visible && s != q {
+                        m[(b * seq_len + t) * total + s] = f32::NEG_INFINITY;
+                    }
+                }
+            }
+        }
+        Tensor::from_vec(m, (b_sz, 1, seq_len, total), dev).map(Some)
+    }
+}
+
+/// Keys and values of every layer for one batch, filled by successive forward calls.
+pub struct KvCache {
+    layers: Vec<candle_nn::kv_cache::KvCache>,
+}
+
+impl KvCache {
+    /// An empty cache for `num_layers` layers, preallocating `max_len` slots.
+    pub fn new(num_layers: usize, max_len: usize) -> Self {
+        KvCache { layers: (0..num_layers).map(|_| candle_nn::kv_cache::KvCache::new(2, max_len)).collect() }
+    }
+
+    /// Slots filled so far.
+    pub fn len(&self) -> usize {
+        self.layers.first().map_or(0, |c| c.current_seq_len())
+    }
+
+    /// Whether nothing is cached yet.
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+}
+
+struct Rotary {
+    inv_freq: Vec<f32>,
+}
+
+impl Rotary {
+    fn new(head_dim: usize, theta: f64) -> Self {
+        // transformers: 1 / theta^(arange(0, d, 2) / d), computed in float32.
+        let inv_freq = (0..head_dim / 2).map(|i| 1.0 / (theta as f32).powf((2 * i) as f32 / head_dim as f32)).collect();
+        Rotary { inv_freq }
+    }
+
+    /// cos and sin `[B, T, head_dim / 2]` for per-sequence positions.
+    fn cos_sin(&self, positions: &[Vec<u32>], dev: &Device) -> Result<(Tensor, Tensor)> {
+        let b_sz = positions.len();
+        let seq_len = positions.first().map_or(0, Vec::len);
+        let half = self.inv_freq.len();
+        let mut cos = Vec::with_capacity(b_sz * seq_len * half);
+        let mut sin = Vec::with_capacity(b_sz * seq_len * half);
+        for p in positions.iter().flatten() {
+            for &f in &self.inv_freq {
+                let angle = *p as f32 * f;
+                cos.push(angle.cos());
+                sin.push(angle.sin());
+            }
+        }
+        Ok((Tensor::from_vec(cos, (b_sz, seq_len, half), dev)?, Tensor::from_vec(sin, (b_sz, seq_len, half), dev)?))
+    }
+}
+
+struct Attention {
+    q_proj: Linear,
+    k_proj: Linear,
+    v_proj: Linear,
+    o_proj: Linear,
+    num_heads: usize,
+    num_kv_heads: usize,
+    head_dim: usize,
+}
+
+impl Attention {
+    fn new(d: &LlamaDims, vb: VarBuilder) -> Result<Self> {
+        let kv_dim = d.num_kv_heads * d.head_dim;
+        let q_dim = d.num_heads * d.head_dim;
+        Ok(Attention {
+            q_proj: candle_nn::linear_no_bias(d.hidden_size, q_dim, vb.pp("q_proj"))?,
+            k_proj: candle_nn::linear_no_bias(d.hidden_size, kv_dim, vb.pp("k_proj"))?,
+            v_proj: candle_nn::linear_no_bias(d.hidden_size, kv_dim, vb.pp("v_proj"))?,
+            o_proj: candle_nn::linear_no_bias(q_dim, d.hidden_size, vb.pp("o_proj"))?,
+            num_heads: d.num_heads,
+            num_kv_heads: d.num_kv_heads,
+            head_dim: d.head_dim,
+        })
+    }
+
+    fn forward(
+        &self,
+        xs: &Tensor,
+        cos_sin: &(Tensor, Tensor),
+        mask: Option<&Tensor>,
+        cache: Option<&mut candle_nn::kv_cache::KvCache>,
+    ) -> Result<Tensor> {
+        let (b_sz, seq_len, _) = xs.dims3()?;
+        let heads = |t: Tensor, n: usize| t.reshape((b_sz, seq_len, n, self.head_dim))?.transpose(1, 2)?.contiguous();
+        let q = heads(self.q_proj.forward(xs)?, self.num_heads)?;
+        let k = heads(self.k_proj.forward(xs)?, self.num_kv_heads)?;
+        let v = heads(self.v_proj.forward(xs)?, self.num_kv_heads)?;
+        let q = candle_nn::rotary_emb::rope(&q, &cos_sin.0, &cos_sin.1)?;
+        let k = candle_nn::rotary_emb::rope(&k, &cos_sin.0, &cos_sin.1)?;
+        let (k, v) = match cache {
+            Some(c) => c.append(&k, &v)?,
+            None => (k, v),
+        };
+        let (k, v) = (self.repeat_kv(k)?, self.repeat_kv(v)?);
+        let scale = 1.0 / (self.head_dim as f64).sqrt();
+        let mut scores = (q.matmul(&k.t()?)? * scale)?;
+        if let Some(m) = mask {
+            scores = scores.broadcast_add(m)?;
+        }
+        let probs = candle_nn::ops::softmax_last_dim(&scores)?;
+        let out = probs.matmul(&v)?.transpose(1, 2)?.reshape((b_sz, seq_len, self.num_heads * self.head_dim))?;
+        self.o_proj.forward(&out)
+    }
+
+    fn repeat_kv(&self, xs: Tensor) -> Result<Tensor> {
+        let n_rep = self.num_heads / self.num_kv_heads;
+        if n_rep == 1 {
+            return Ok(xs);
+        }
+        let (b_sz, n_kv, seq_len, head_dim) = xs.dims4()?;
+        xs.unsqueeze(2)?.expand((b_sz, n_kv, n_rep, seq_len, head_dim))?.reshape((
+            b_sz,
+            n_kv * n_rep,
+            seq_len,
+            head_dim,
+        ))
+    }
+}
+
+struct Mlp {
+    gate_proj: Linear,
+    up_proj: Linear,
+    down_proj: Linear,
+}
+
+impl Mlp {
+    fn new(d: &LlamaDims, vb: VarBuilder) -> Result<Self> {
+        Ok(Mlp {
+            gate_proj: candle_nn::linear_no_bias(d.hidden_size, d.intermediate_size, vb.pp("gate_proj"))?,
+            up_proj: candle_nn::linear_no_bias(d.hidden_size, d.intermediate_size, vb.pp("up_proj"))?,
+            down_proj: candle_nn::linear_no_bias(d.intermediate_size, d.hidden_size, vb.pp("down_proj"))?,
+        })
+    }
+}
+
+impl Module for Mlp {
+    fn forward(&self, xs: &Tensor) -> Result<Tensor> {
+        let gate = candle_nn::ops::silu(&self.gate_proj.forward(xs)?)?;
+        self.down_proj.forward(&(gate * self.up_proj.forward(xs)?)?)
+    }
+}
+
+struct DecoderLayer {
+    input_layernorm: RmsNorm,
+    self_attn: Attention,
+    post_attention_layernorm: RmsNorm,
+    mlp: Mlp,
+}
+
+impl DecoderLayer {
+    fn new(d: &LlamaDims, eps: f64, vb: VarBuilder) -> Result<Self> {
+        Ok(DecoderLayer {
+            input_layernorm: candle_nn::rms_norm(d.hidden_size, eps, vb.pp("input_layernorm"))?,
+            self_attn: Attention::new(d, vb.pp("self_attn"))?,
+            post_attention_layernorm: candle_nn::rms_norm(d.hidden_size, eps, vb.pp("post_attention_layernorm"))?,
+            mlp: Mlp::new(d, vb.pp("mlp"))?,
+        })
+    }
+
+    fn forward(
+        &self,
+        xs: &Tensor,
+        cos_sin: &(Tensor, Tensor),
+        mask: Option<&Tensor>,
+        cache: Option<&mut candle_nn::kv_cache::KvCache>,
+    ) -> Result<Tensor> {
+        let h = self.self_attn.forward(&self.input_layernorm.forward(xs)?, cos_sin, mask, cache)?;
+        let xs = (xs + h)?;
+        let h = self.mlp.forward(&self.post_attention_layernorm.forward(&xs)?)?;
+        xs + h
+    }
+}
+
+/// `LlamaForCausalLM` weights under `vb` (`model.*`, `lm_head.*`).
+pub struct Llama {
+    embed_tokens: Embedding,
+    layers: Vec<DecoderLayer>,
+    norm: RmsNorm,
+    lm_head: Option<Linear>,
+    rotary: Rotary,
+    dims: LlamaDims,
+}
+
+impl Llama {
+    /// Loads the decoder; sizes missing from `cfg` come from the tensors. `with_lm_head` false
+    /// skips `lm_head` (OpenVLA-OFT's regression head never reads it).
+    pub fn new(cfg: &LlamaConfig, with_lm_head: bool, vb: VarBuilder) -> Result<Self> {
+        if cfg.hidden_act != "silu" {
+            candle_core::bail!("text_config.hidden_act {:?} is not supported (only silu)", cfg.hidden_act);
+        }
+        if cfg.rope_scaling.as_ref().is_some_and(|v| !v.is_null()) {
+            candle_core::bail!("text_config.rope_scaling is not supported");
+        }
+        let vb_m = vb.pp("model");
+        let embed = match (cfg.vocab_size, cfg.hidden_size) {
+            (Some(v), Some(h)) => vb_m.pp("embed_tokens").get((v, h), "weight")?,
+            _ => vb_m.pp("embed_tokens").get_unchecked("weight")?,
+        };
+        let (vocab_size, hidden_size) = embed.dims2()?;
+        for (field, stated, found) in
+            [("vocab_size", cfg.vocab_size, vocab_size), ("hidden_size", cfg.hidden_size, hidden_size)]
+        {
+            if stated.is_some_and(|s| s != found) {
+                candle_core::bail!("text_config.{field} is {stated:?} but the embedding table says {found}");
+            }
+        }
+        let vb_l = vb_m.pp("layers");
+        let intermediate_size = match cfg.intermediate_size {
+            Some(i) => i,
+            None => vb_l.pp(0).pp("mlp").pp("gate_proj").get_unchecked("weight")?.dim(0)?,
+        };
+        let num_layers = match cfg.num_hidden_layers {
+            Some(n) => n,
+            None => (0..).take_while(|i| vb_l.pp(i).pp("input_layernorm").contains_tensor("weight")).count(),
+        };
+        let num_heads = match cfg.num_attention_heads {
+            Some(n) => n,
+            None if hidden_size % LLAMA_HEAD_DIM == 0 => hidden_size / LLAMA_HEAD_DIM,
+            None => candle_core::bail!(
+                "hidden size {hidden_size} is not a multiple of the Llama head dim {LLAMA_HEAD_DIM}; set num_attention_heads"
+            ),
+        };
+        let num_kv_heads = cfg.num_key_value_heads.unwrap_or(num_heads);
+        if num_heads == 0 || hidden_size % num_heads != 0 || num_kv_heads == 0 || num_heads % num_kv_heads != 0 {
+            candle_core::bail!("{num_heads} heads / {num_kv_heads} kv heads do not divide hidden size {hidden_size}");
+        }
+        let dims = LlamaDims {
+            vocab_size,
+            hidden_size,
+            intermediate_size,
+            num_layers,
+            num_heads,
+            num_kv_heads,
+            head_dim: hidden_size / num_heads,
+        };
+        let layers = (0..num_layers)
+            .map(|i| DecoderLayer::new(&dims, cfg.rms_norm_eps, vb_l.pp(i)))
+            .collect::<Result<Vec<_>>>()?;
+        let norm = candle_nn::rms_norm(hidden_size, cfg.rms_norm_eps, vb_m.pp("norm"))?;
+        let lm_head = match (with_lm_head, cfg.tie_word_embeddings) {
+            (false, _) => None,
+            (true, true) => Some(Linear::new(embed.clone(), None)),
+            (true, false) => Some(candle_nn::linear_no_bias(hidden_size, vocab_size, vb.pp("lm_head"))?),
+        };
+        Ok(Llama {
+            embed_tokens: Embedding::new(embed, hidden_size),
+            layers,
+            norm,
+            lm_head,
+            rotary: Rotary::new(dims.head_dim, cfg.rope_theta),
+            dims,
+        })
+    }
+
+    /// The loaded sizes.
+    pub fn dims(&self) -> &LlamaDims {
+        &self.dims
+    }
+
+    /// Token embeddings `[B, T, H]` of ids `[B, T]`.
+    pub fn embed(&self, ids: &Tensor) -> Result<Tensor> {
+        self.embed_tokens.forward(ids)
+    }
+
+    /// Runs the decoder over `xs` `[B, T, H]` (new slots only when `cache` holds earlier ones) and
+    /// returns the hidden states after the final norm.
+    pub fn forward(&self, xs: &Tensor, layout: &SeqLayout, mut cache: Option<&mut KvCache>) -> Result<Tensor> {
+        let (b_sz, seq_len, _) = xs.dims3()?;
+        if layout.pad_left.len() != b_sz {
+            candle_core::bail!("layout has {} sequences for a batch of {b_sz}", layout.pad_left.len());
+        }
+        let cached = cache.as_ref().map_or(0, |c| c.len());
+        if cached != layout.offset {
+            candle_core::bail!("layout offset {} but the cache holds {cached} slots", layout.offset);
+        }
+        let dev = xs.device();
+        let cos_sin = self.rotary.cos_sin(&layout.positions(seq_len), dev)?;
+        let mask = layout.mask(seq_len, dev)?;
+        let mut xs = xs.clone();
+        for (i, layer) in self.layers.iter().enumerate() {
+            let layer_cache = cache.as_mut().and_then(|c| c.layers.get_mut(i));
+            xs = layer.forward(&xs, &cos_sin, mask.as_ref(), layer_cache)?;
+        }
+        self.norm.forward(&xs)
+    }
+
+    /// Logits `[.., vocab]` of final hidden states.
+    pub fn logits(&self, hidden: &Tensor) -> Result<Tensor> {
+        match &self.lm_head {
+            Some(head) => head.forward(hidden),
+            None => candle_core::bail!("the decoder was loaded without lm_head"),
+        }
+    }
+}
+
+/// Index of the first maximum of each row of `[B, V]` logits (torch `argmax` semantics).
+pub fn argmax_rows(logits: &Tensor) -> Result<Vec<u32>> {
+    let rows: Vec<Vec<f32>> = logits.to_dtype(DType::F32)?.to_vec2()?;
+    Ok(rows
+        .iter()
+        .map(|r| {
+            let mut best = 0;
+            for (i, &v) in r.iter().enumerate() {
+                if v > r[best] {
+                    best = i;
+                }
+            }
+            best as u32
+        })
+        .collect())
+}
+
+/// The last slot's row of `[B, T, H]`, as `[B, H]`.
+pub fn last_position(xs: &Tensor) -> Result<Tensor> {
+    let seq_len = xs.dim(1)?;
+    xs.narrow(1, seq_len - 1, 1)?.squeeze(1)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn text_config_defaults_are_llama_config_defaults() {
+        // OpenVLA's saved text_config: everything else is LlamaConfig's default (spec §3.3).
+        let cfg: LlamaConfig = serde_json::from_str(
+            r#"{"model_type": "llama", "pad_token_id": 32000, "torch_dtype": "bfloat16", "vocab_size": 32064}"#,
+        )
+        .unwrap();
+        assert_eq!(cfg.rms_norm_eps, 1e-6);
+        assert_eq!(cfg.rope_theta, 10_000.0);
+        assert_eq!(cfg.vocab_size, Some(32064));
+        assert_eq!(cfg.hidden_size, None);
+        assert!(!cfg.tie_word_embeddings);
+    }
+
+    #[test]
+    fn masks_hide_padding_and_the_future() {
+        let layout = SeqLayout { pad_left: vec![0, 2], offset: 0, kind: AttentionKind::Causal };
+        let mask = layout.mask(3, &Device::Cpu).unwrap().unwrap().squeeze(1).unwrap().to_vec3::<f32>().unwrap();
+        let inf = f32::NEG_INFINITY;
+        assert_eq!(mask[0], vec![vec![0., inf, inf], vec![0., 0., inf], vec![0., 0., 0.]]);
+        // Sequence 1 starts at slot 2; its padding rows see only themselves.
+        assert_eq!(mask[1], vec![vec![0., inf, inf], vec![inf, 0., inf], vec![inf, inf, 0.]]);
+        assert_eq!(layout.positions(3), vec![vec![0, 1, 2], vec![0, 0, 0]]);
+        let bidir = SeqLayout { pad_left: vec![0, 0], offset: 0, kind: AttentionKind::Bidirectional };
+        assert!(bidir.mask(3, &Device::Cpu).unwrap().is_none());
+        let decode = SeqLayout { pad_left: vec![0, 2], offset: 3, kind: AttentionKind::Causal };
+        let mask = decode.mask(1, &Device::Cpu).unwrap().unwrap().squeeze(1).unwrap().to_vec3::<f32>().unwrap();
+        assert_eq!(mask[1], vec![vec![inf, inf, 0., 0.]]);
+        assert_eq!(decode.positions(1), vec![vec![3], vec![1]]);
+    }
+
+    #[test]
+    fn argmax_takes_the_first_maximum() {
+        let t = Tensor::new(&[[1f32, 3., 3.], [5., 0., 5.]], &Device::Cpu).unwrap();
+        assert_eq!(argmax_rows(&t).unwrap(), vec![1, 0]);
+    }
+}

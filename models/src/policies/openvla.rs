@@ -1,0 +1,966 @@
+//! OpenVLA (Kim et al. 2024, "OpenVLA: An Open-Source Vision-Language-Action Model") and
+//! OpenVLA-OFT (Kim, Finn, Liang 2025, "Fine-Tuning Vision-Language-Action Models: Optimizing
+//! Speed and Success") on the Prismatic backbone, as the released Hugging Face checkpoints run
+//! them (`modeling_prismatic.py` of openvla/openvla and moojink/openvla-oft).
+//!
+//! Both: fused DINOv2-reg + SigLIP patch features (second-to-last blocks, channel-concatenated),
+//! the three-layer GELU projector, Llama-2 with the patches right after BOS, the prompt
+//! `In: What action should the robot take to {task}?\nOut:` plus the lone `▁` piece (29871).
+//! OpenVLA decodes one action greedily, a token per dimension, through a KV cache, and maps the
+//! tokens to the centres of 256 bins. OFT runs one bidirectional pass over several images, a
+//! proprio token and zeroed action placeholders, and regresses an action chunk from the hidden
+//! states of the placeholders with an MLP-ResNet head. Both un-normalise with
+//! `norm_stats[unnorm_key]` (q01/q99, the mask leaves the gripper as predicted).
+
+use std::collections::{BTreeMap, HashMap};
+use std::path::{Path, PathBuf};
+
+use candle_core::{D, DType, Device, Module, Tensor};
+use candle_nn::{LayerNorm, LayerNormConfig, Linear, VarBuilder};
+use serde::Deserialize;
+
+use crate::checkpoint::{self, Weights};
+use crate::error::{PolicyError, Result};
+use crate::nn::llama::{self, AttentionKind, KvCache, Llama, LlamaConfig, SeqLayout};
+use crate::nn::timm_vit::{TimmVit, VitKind};
+use crate::policies::LoadOptions;
+use crate::policy::{
+    ActionChunk, BatchKey, CameraSpec, Event, EventSink, Family, Instruction, Output, Policy, PolicySpec, Prepared,
+    Request, Stage,
+};
+use crate::preprocess;
+
+/// The only vision backbone of the released OpenVLA / OFT checkpoints.
+const FUSED_BACKBONE_ID: &str = "dinosiglip-vit-so-224px";
+/// The prompt around the lower-cased instruction (`PurePromptBuilder`, "openvla" family).
+const PROMPT_PREFIX: &str = "In: What action should the robot take to ";
+const PROMPT_SUFFIX: &str = "?\nOut:";
+/// SentencePiece's lone word-start piece; `predict_action` appends it (Llama-2 id 29871) so that
+/// the first action token follows it as in training.
+const SPACE_PIECE: &str = "\u{2581}";
+/// OFT's STOP token, kept after the placeholders with its real embedding.
+const OFT_STOP_TOKEN: u32 = 2;
+/// Area of the evaluation-time centre crop (training used `random_resized_crop(scale=0.9)`).
+const CENTER_CROP_AREA: f32 = 0.9;
+/// OFT adds this to every statistics range when (un)normalising.
+const OFT_RANGE_EPS: f64 = 1e-8;
+/// LayerNorm epsilon of the OFT heads (PyTorch's default).
+const OFT_HEAD_LN_EPS: f64 = 1e-5;
+/// Camera of OpenVLA and the third-person camera of OFT.
+pub const PRIMARY_CAMERA: &str = "image";
+/// The wrist camera of the LIBERO OFT checkpoints.
+pub const WRIST_CAMERA: &str = "wrist_image";
+/// `ActionEncoding.EEF_POS`, the 7-D layout of every OpenVLA / LIBERO dataset.
+const EEF_ACTION_NAMES: [&str; 7] = ["x", "y", "z", "roll", "pitch", "yaw", "gripper"];
+/// Per-backbone pixel normalisation when `preprocessor_config.json` is absent (timm data configs
+/// of the two towers: ImageNet for DINOv2, 0.5/0.5 for SigLIP).
+const DEFAULT_MEANS: [[f32; 3]; 2] = [[0.485, 0.456, 0.406], [0.5, 0.5, 0.5]];
+const DEFAULT_STDS: [[f32; 3]; 2] = [[0.229, 0.224, 0.225], [0.5, 0.5, 0.5]];
+
+fn default_n_action_bins() -> usize {
+    256
+}
+
+fn default_true() -> bool {
+    true
+}
+
+/// `OpenVLAConfig` (`config.json`) fields this crate reads.
+#[derive(Debug, Clone, Deserialize)]
+pub struct PrismaticConfig {
+    /// Vision backbone; only `dinosiglip-vit-so-224px` is released.
+    pub vision_backbone_id: String,
+    /// Language backbone, e.g. `llama2-7b-pure`.
+    #[serde(default)]
+    pub llm_backbone_id: String,
+    /// Projector variant; only `no-align+fused-gelu-mlp` is released.
+    #[serde(default)]
+    pub arch_specifier: String,
+    /// Whether the DINOv2 + SigLIP pair is fused.
+    #[serde(default = "default_true")]
+    pub use_fused_vision_backbone: bool,
+    /// Processor resize strategy; the released models use `resize-naive`.
+    #[serde(default)]
+    pub image_resize_strategy: String,
+    /// Network input size (height, width).
+    pub image_sizes: Vec<usize>,
+    /// Bins of the action tokenizer.
+    #[serde(default = "default_n_action_bins")]
+    pub n_action_bins: usize,
+    /// Rows added to the tokenizer's vocabulary; the action tokens sit below them.
+    pub pad_to_multiple_of: usize,
+    /// Dataset statistics by dataset name.
+    #[serde(default)]
+    pub norm_stats: BTreeMap<String, DatasetStats>,
+    /// The Llama config, holding only what differs from `LlamaConfig`'s defaults.
+    pub text_config: LlamaConfig,
+    /// Our extension: whether to apply the 0.9-area centre crop (default: on for OFT and for
+    /// checkpoints whose datasets are all LIBERO ones, i.e. trained with image augmentation).
+    #[serde(default)]
+    pub center_crop: Option<bool>,
+}
+
+/// Statistics of one dataset (`dataset_statistics.json` / `norm_stats` entries).
+#[derive(Debug, Clone, Deserialize)]
+pub struct DatasetStats {
+    /// Action statistics.
+    pub action: Stats,
+    /// Proprioceptive-state statistics (used by OFT).
+    #[serde(default)]
+    pub proprio: Option<Stats>,
+}
+
+/// Per-dimension statistics; `mask` false leaves a dimension as the model predicts it.
+#[derive(Debug, Clone, Deserialize)]
+pub struct Stats {
+    /// 1st percentile.
+    pub q01: Vec<f64>,
+    /// 99th percentile.
+    pub q99: Vec<f64>,
+    /// Minimum (the bounds of ALOHA-style normalisation).
+    #[serde(default)]
+    pub min: Option<Vec<f64>>,
+    /// Maximum.
+    #[serde(default)]
+    pub max: Option<Vec<f64>>,
+    /// Which dimensions are normalised; default all.
+    #[serde(default)]
+    pub mask: Option<Vec<bool>>,
+}
+
+/// Which statistics bound the normalised range.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Bounds {
+    /// q01 / q99 (LIBERO, Bridge).
+    Q99,
+    /// min / max (ALOHA).
+    MinMax,
+}
+
+impl Stats {
+    fn bounds(&self, bounds: Bounds) -> Option<(&[f64], &[f64])> {
+        match bounds {
+            Bounds::Q99 => Some((&self.q01, &self.q99)),
+            Bounds::MinMax => Some((self.min.as_deref()?, self.max.as_deref()?)),
+        }
+    }
+
+    fn dim(&self) -> usize {
+        self.q01.len()
+    }
+
+    fn check(&self, what: &str) -> std::result::Result<(), String> {
+        let n = self.q01.len();
+        let lens = [
+            Some(self.q99.len()),
+            self.min.as_ref().map(Vec::len),
+            self.max.as_ref().map(Vec::len),
+            self.mask.as_ref().map(Vec::len),
+        ];
+        if n == 0 || lens.iter().flatten().any(|&l| l != n) {
+            return Err(format!("{what}: q01/q99/min/max/mask lengths differ or are empty"));
+        }
+        Ok(())
+    }
+
+    /// `where(mask, 0.5 (a + 1) (hi - lo + eps) + lo, a)` in f64, as numpy does it.
+    fn unnormalize(&self, a: &[f32], bounds: Bounds, eps: f64) -> Vec<f32> {
+        let Some((lo, hi)) = self.bounds(bounds) else { return a.to_vec() };
+        a.iter()
+            .enumerate()
+            .map(|(i, &v)| {
+                let v = f64::from(v);
+                if self.mask.as_ref().is_none_or(|m| m[i]) {
+                    (0.5 * (v + 1.0) * (hi[i] - lo[i] + eps) + lo[i]) as f32
+                } else {
+                    v as f32
+                }
+            })
+            .collect()
+    }
+
+    /// OFT's `normalize_proprio`: `clip(where(mask, 2 (s - lo) / (hi - lo + 1e-8) - 1, s), -1, 1)`.
+    fn normalize(&self, s: &[f32], bounds: Bounds) -> Vec<f32> {
+        let Some((lo, hi)) = self.bounds(bounds) else { return s.to_vec() };
+        s.iter()
+            .enumerate()
+            .map(|(i, &v)| {
+                let v = f64::from(v);
+                let n = if self.mask.as_ref().is_none_or(|m| m[i]) {
+                    2.0 * (v - lo[i]) / (hi[i] - lo[i] + OFT_RANGE_EPS) - 1.0
+                } else {
+                    v
+                };
+                n.clamp(-1.0, 1.0) as f32
+            })
+            .collect()
+    }
+}
+
+/// The 256-bin action tokenizer: token `vocab - d` for bin index `d` (`np.digitize`), decoded to
+/// bin centres.
+#[derive(Debug, Clone)]
+pub struct ActionTokenizer {
+    centers: Vec<f64>,
+    vocab_unpadded: i64,
+}
+
+impl ActionTokenizer {
+    /// `n_bins` uniform bins over [-1, 1]; `vocab_unpadded` = model vocabulary - padding rows.
+    pub fn new(n_bins: usize, vocab_unpadded: usize) -> Self {
+        // np.linspace(-1, 1, n): start + k * step, with the last edge set to stop exactly.
+        let step = 2.0 / (n_bins - 1) as f64;
+        let mut edges: Vec<f64> = (0..n_bins).map(|k| k as f64 * step - 1.0).collect();
+        if let Some(last) = edges.last_mut() {
+            *last = 1.0;
+        }
+        let centers = edges.windows(2).map(|w| (w[0] + w[1]) / 2.0).collect();
+        ActionTokenizer { centers, vocab_unpadded: vocab_unpadded as i64 }
+    }
+
+    /// The normalised value of a token; ids outside the action range saturate to the end bins.
+    pub fn decode(&self, token: u32) -> f32 {
+        let idx = (self.vocab_unpadded - i64::from(token) - 1).clamp(0, self.centers.len() as i64 - 1);
+        self.centers[idx as usize] as f32
+    }
+}
+
+struct Projector {
+    fc1: Linear,
+    fc2: Linear,
+    fc3: Linear,
+}
+
+impl Projector {
+    fn new(vision_dim: usize, llm_dim: usize, vb: VarBuilder) -> candle_core::Result<Self> {
+        let hidden = 4 * vision_dim;
+        Ok(Projector {
+            fc1: candle_nn::linear(vision_dim, hidden, vb.pp("fc1"))?,
+            fc2: candle_nn::linear(hidden, llm_dim, vb.pp("fc2"))?,
+            fc3: candle_nn::linear(llm_dim, llm_dim, vb.pp("fc3"))?,
+        })
+    }
+}
+
+impl Module for Projector {
+    fn forward(&self, xs: &Tensor) -> candle_core::Result<Tensor> {
+        let xs = self.fc1.forward(xs)?.gelu_erf()?;
+        self.fc3.forward(&self.fc2.forward(&xs)?.gelu_erf()?)
+    }
+}
+
+/// The network of `model.safetensors`: fused vision backbone, projector and Llama decoder.
+pub struct Prismatic {
+    featurizer: TimmVit,
+    fused_featurizer: TimmVit,
+    projector: Projector,
+    llm: Llama,
+}
+
+impl Prismatic {
+    /// Loads the network; `with_lm_head` false skips `lm_head` (OFT).
+    pub fn new(cfg: &PrismaticConfig, with_lm_head: bool, vb: VarBuilder) -> candle_core::Result<Self> {
+        if cfg.vision_backbone_id != FUSED_BACKBONE_ID || !cfg.use_fused_vision_backbone {
+            candle_core::bail!(
+                "vision_backbone_id {:?} is not supported (the released models use {FUSED_BACKBONE_ID:?})",
+                cfg.vision_backbone_id
+            );
+        }
+        if !cfg.arch_specifier.is_empty() && !cfg.arch_specifier.ends_with("fused-gelu-mlp") {
+            candle_core::bail!("arch_specifier {:?} is not supported (fused-gelu-mlp only)", cfg.arch_specifier);
+        }
+        let vb_v = vb.pp("vision_backbone");
+        let featurizer = TimmVit::new(VitKind::Dinov2Reg, vb_v.pp("featurizer"))?;
+        let fused_featurizer = TimmVit::new(VitKind::Siglip, vb_v.pp("fused_featurizer"))?;
+        if featurizer.dims().num_patches != fused_featurizer.dims().num_patches {
+            candle_core::bail!("the two vision towers have different patch grids");
+        }
+        let llm = Llama::new(&cfg.text_config, with_lm_head, vb.pp("language_model"))?;
+        let vision_dim = featurizer.dims().embed_dim + fused_featurizer.dims().embed_dim;
+        let projector = Projector::new(vision_dim, llm.dims().hidden_size, vb.pp("projector"))?;
+        Ok(Prismatic { featurizer, fused_featurizer, projector, llm })
+    }
+
+    /// The decoder.
+    pub fn llm(&self) -> &Llama {
+        &self.llm
+    }
+
+    /// Patches per image.
+    pub fn num_patches(&self) -> usize {
+        self.featurizer.dims().num_patches
+    }
+
+    /// Pixel values `[N, 6, H, W]` (DINO-normalised RGB, then SigLIP-normalised) -> projected
+    /// patch embeddings `[N, num_patches, hidden]`.
+    pub fn patches(&self, pixel_values: &Tensor) -> candle_core::Result<Tensor> {
+        let dino = self.featurizer.forward(&pixel_values.narrow(1, 0, 3)?.contiguous()?)?;
+        let siglip = self.fused_featurizer.forward(&pixel_values.narrow(1, 3, 3)?.contiguous()?)?;
+        self.projector.forward(&Tensor::cat(&[dino, siglip], D::Minus1)?)
+    }
+}
+
+struct MlpResNetBlock {
+    norm: LayerNorm,
+    fc: Linear,
+}
+
+/// OFT's `L1RegressionActionHead`: an MLP-ResNet from the concatenated hidden states of one
+/// action's placeholders to its values.
+pub struct L1RegressionActionHead {
+    layer_norm1: LayerNorm,
+    fc1: Linear,
+    blocks: Vec<MlpResNetBlock>,
+    layer_norm2: LayerNorm,
+    fc2: Linear,
+    action_dim: usize,
+}
+
+impl L1RegressionActionHead {
+    /// Loads the head from a state dict with the `module.` prefix removed; sizes from shapes.
+    pub fn new(llm_dim: usize, vb: VarBuilder) -> candle_core::Result<Self> {
+        let vb = vb.pp("model");
+        let ln = LayerNormConfig { eps: OFT_HEAD_LN_EPS, ..Default::default() };
+        let fc2_w = vb.pp("fc2").get_unchecked("weight")?;
+        let (action_dim, hidden) = fc2_w.dims2()?;
+        let input_dim = llm_dim * action_dim;
+        let vb_b = vb.pp("mlp_resnet_blocks");
+        let n_blocks = (0..).take_while(|i| vb_b.pp(i).pp("ffn").pp(0).contains_tensor("weight")).count();
+        let blocks = (0..n_blocks)
+            .map(|i| {
+                let vb_f = vb_b.pp(i).pp("ffn");
+                Ok(MlpResNetBlock {
+                    norm: candle_nn::layer_norm(hidden, ln, vb_f.pp(0))?,
+                    fc: candle_nn::linear(hidden, hidden, vb_f.pp(1))?,
+                })
+            })
+            .collect::<candle_core::Result<Vec<_>>>()?;
+        Ok(L1RegressionActionHead {
+            layer_norm1: candle_nn::layer_norm(input_dim, ln, vb.pp("layer_norm1"))?,
+            fc1: candle_nn::linear(input_dim, hidden, vb.pp("fc1"))?,
+            blocks,
+            layer_norm2: candle_nn::layer_norm(hidden, ln, vb.pp("layer_norm2"))?,
+            fc2: Linear::new(fc2_w, Some(vb.pp("fc2").get(action_dim, "bias")?)),
+            action_dim,
+        })
+    }
+
+    /// Values per action.
+    pub fn action_dim(&self) -> usize {
+        self.action_dim
+    }
+}
+
+impl Module for L1RegressionActionHead {
+    fn forward(&self, xs: &Tensor) -> candle_core::Result<Tensor> {
+        let mut xs = self.fc1.forward(&self.layer_norm1.forward(xs)?)?.relu()?;
+        for b in &self.blocks {
+            xs = (&xs + b.fc.forward(&b.norm.forward(&xs)?)?.relu()?)?;
+        }
+        self.fc2.forward(&self.layer_norm2.forward(&xs)?)
+    }
+}
+
+/// OFT's `ProprioProjector`: the normalised state to one token.
+pub struct ProprioProjector {
+    fc1: Linear,
+    fc2: Linear,
+    proprio_dim: usize,
+}
+
+impl ProprioProjector {
+    /// Loads the projector (`fc1`, `fc2`); the state size comes from `fc1`.
+    pub fn new(llm_dim: usize, vb: VarBuilder) -> candle_core::Result<Self> {
+        let w1 = vb.pp("fc1").get_unchecked("weight")?;
+        let (out, proprio_dim) = w1.dims2()?;
+        if out != llm_dim {
+            candle_core::bail!("proprio projector fc1.weight is {:?}, expected [{llm_dim}, P]", w1.dims());
+        }
+        Ok(ProprioProjector {
+            fc1: Linear::new(w1, Some(vb.pp("fc1").get(llm_dim, "bias")?)),
+            fc2: candle_nn::linear(llm_dim, llm_dim, vb.pp("fc2"))?,
+            proprio_dim,
+        })
+    }
+
+    /// State values it takes.
+    pub fn proprio_dim(&self) -> usize {
+        self.proprio_dim
+    }
+}
+
+impl Module for ProprioProjector {
+    fn forward(&self, xs: &Tensor) -> candle_core::Result<Tensor> {
+        self.fc2.forward(&self.fc1.forward(xs)?.gelu_erf()?)
+    }
+}
+
+/// The constants OFT chooses by robot platform (`prismatic/vla/constants.py`), recognised here by
+/// the head's action and state sizes since the checkpoint records neither.
+struct OftPlatform {
+    chunk: usize,
+    bounds: Bounds,
+    cameras: &'static [&'static str],
+}
+
+fn oft_platform(action_dim: usize, proprio_dim: usize) -> Option<OftPlatform> {
+    match (action_dim, proprio_dim) {
+        (7, 8) => Some(OftPlatform { chunk: 8, bounds: Bounds::Q99, cameras: &[PRIMARY_CAMERA, WRIST_CAMERA] }),
+        (14, 14) => Some(OftPlatform {
+            chunk: 25,
+            bounds: Bounds::MinMax,
+            cameras: &[PRIMARY_CAMERA, "left_wrist_image", "right_wrist_image"],
+        }),
+        _ => None,
+    }
+}
+
+struct Oft {
+    action_head: L1RegressionActionHead,
+    proprio_projector: ProprioProjector,
+    chunk: usize,
+    bounds: Bounds,
+}
+
+/// A loaded OpenVLA or OpenVLA-OFT checkpoint.
+pub struct OpenVla {
+    spec: PolicySpec,
+    net: Prismatic,
+    oft: Option<Oft>,
+    tokenizer: tokenizers::Tokenizer,
+    space_token: u32,
+    stats: BTreeMap<String, DatasetStats>,
+    action_tokenizer: ActionTokenizer,
+    means: [[f32; 3]; 2],
+    stds: [[f32; 3]; 2],
+    image_size: usize,
+    center_crop: bool,
+    device: Device,
+}
+
+/// One request after [`Policy::prepare`].
+struct Job {
+    /// `[cameras, 6, S, S]` normalised pixels.
+    pixels: Vec<f32>,
+    /// BOS + prompt + `▁`.
+    ids: Vec<u32>,
+    unnorm_key: String,
+    /// Normalised state (OFT).
+    proprio: Option<Vec<f32>>,
+}
+
+#[derive(Deserialize)]
+struct PreprocessorConfig {
+    #[serde(default)]
+    means: Option<Vec<Vec<f32>>>,
+    #[serde(default)]
+    stds: Option<Vec<Vec<f32>>>,
+    #[serde(default)]
+    image_resize_strategy: Option<String>,
+}
+
+fn three(v: &[f32], path: &Path, what: &str) -> Result<[f32; 3]> {
+    v.try_into().map_err(|_| PolicyError::checkpoint(path, format!("{what}: expected 3 values, found {}", v.len())))
+}
+
+fn find_files(dir: &Path, prefix: &str, suffix: &str) -> Result<Vec<PathBuf>> {
+    let mut found: Vec<PathBuf> = std::fs::read_dir(dir)
+        .map_err(|e| PolicyError::checkpoint(dir, e.to_string()))?
+        .filter_map(|e| e.ok())
+        .map(|e| e.path())
+        .filter(|p| {
+            p.file_name().and_then(|n| n.to_str()).is_some_and(|n| n.starts_with(prefix) && n.ends_with(suffix))
+        })
+        .collect();
+    found.sort();
+    Ok(found)
+}
+
+fn one_file(dir: &Path, prefix: &str) -> Result<PathBuf> {
+    let found = find_files(dir, prefix, "_checkpoint.pt")?;
+    match found.as_slice() {
+        [one] => Ok(one.clone()),
+        [] => Err(PolicyError::checkpoint(dir, format!("no {prefix}*_checkpoint.pt"))),
+        many => Err(PolicyError::checkpoint(
+            dir,
+            format!("several {prefix}*_checkpoint.pt files ({}); keep the one to serve", many.len()),
+        )),
+    }
+}
+
+/// The tensors of a PyTorch `.pt` state dict, DDP `module.` prefix removed.
+fn read_pt(path: &Path) -> Result<std::sync::Arc<Weights>> {
+    let tensors = candle_core::pickle::read_all_with_key(path, None)
+        .map_err(|e| PolicyError::checkpoint(path, format!("not a readable PyTorch state dict: {e}")))?;
+    let map: HashMap<String, Tensor> =
+        tensors.into_iter().map(|(k, t)| (k.strip_prefix("module.").map(str::to_string).unwrap_or(k), t)).collect();
+    Ok(Weights::from_tensors(path, map))
+}
+
+/// Turns a candle error raised while building a network into a checkpoint error naming `path`
+/// (candle errors from [`Weights`] already name the file and key).
+fn at(path: &Path) -> impl Fn(candle_core::Error) -> PolicyError + '_ {
+    move |e| PolicyError::checkpoint(path, e.to_string())
+}
+
+/// Loads an OpenVLA (`oft` false) or OpenVLA-OFT (`oft` true) checkpoint directory.
+pub fn load(dir: &Path, opts: &LoadOptions, oft: bool) -> Result<OpenVla> {
+    for (prefix, what) in [
+        (
+            "vision_backbone--",
+            "a FiLM checkpoint (use_film, OFT+): FiLM-conditioned vision backbones are not supported",
+        ),
+        ("noisy_action_projector--", "a diffusion-head OFT checkpoint: only the L1 regression head is supported"),
+    ] {
+        if let Some(f) = find_files(dir, prefix, ".pt")?.first() {
+            return Err(PolicyError::checkpoint(f, format!("{what}; serve an L1-regression checkpoint without FiLM")));
+        }
+    }
+    let config_path = dir.join("config.json");
+    let mut cfg: PrismaticConfig = checkpoint::read_json(&config_path)?;
+    // Like `get_vla` / `_load_dataset_stats`: a local dataset_statistics.json replaces norm_stats.
+    let stats_path = dir.join("dataset_statistics.json");
+    if stats_path.is_file() {
+        cfg.norm_stats = checkpoint::read_json(&stats_path)?;
+    }
+    let stats_origin = if stats_path.is_file() { stats_path.clone() } else { config_path.clone() };
+    if cfg.norm_stats.is_empty() {
+        return Err(PolicyError::checkpoint(&stats_origin, "no dataset statistics (norm_stats)"));
+    }
+    for (name, st) in &cfg.norm_stats {
+        st.action.check(&format!("{name}.action")).map_err(|r| PolicyError::checkpoint(&stats_origin, r))?;
+        if let Some(p) = &st.proprio {
+            p.check(&format!("{name}.proprio")).map_err(|r| PolicyError::checkpoint(&stats_origin, r))?;
+        }
+    }
+    if !cfg.image_resize_strategy.is_empty() && cfg.image_resize_strategy != "resize-naive" {
+        return Err(PolicyError::checkpoint(
+            &config_path,
+            format!("image_resize_strategy {:?} is not supported (resize-naive only)", cfg.image_resize_strategy),
+        ));
+    }
+    let image_size = match cfg.image_sizes.as_slice() {
+        [h, w] if h == w => *h,
+        other => return Err(PolicyError::checkpoint(&config_path, format!("image_sizes {other:?}: expected [S, S]"))),
+    };
+
+    let (mut means, mut stds) = (DEFAULT_MEANS, DEFAULT_STDS);
+    let pre_path = dir.join("preprocessor_config.json");
+    if pre_path.is_file() {
+        let pre: PreprocessorConfig = checkpoint::read_json(&pre_path)?;
+        if let Some(s) = pre.image_resize_strategy.filter(|s| s != "resize-naive") {
+            return Err(PolicyError::checkpoint(&pre_path, format!("image_resize_strategy {s:?} is not supported")));
+        }
+        for (src, dst, what) in [(pre.means, &mut means, "means"), (pre.stds, &mut stds, "stds")] {
+            if let Some(v) = src {
+                if v.len() != 2 {
+                    return Err(PolicyError::checkpoint(&pre_path, format!("{what}: expected one entry per backbone")));
+                }
+                *dst = [three(&v[0], &pre_path, what)?, three(&v[1], &pre_path, what)?];
+            }
+        }
+    }
+
+    let tokenizer_path = opts.tokenizer.clone().unwrap_or_else(|| dir.join("tokenizer.json"));
+    let tokenizer = tokenizers::Tokenizer::from_file(&tokenizer_path)
+        .map_err(|e| PolicyError::checkpoint(&tokenizer_path, format!("not a readable tokenizer: {e}")))?;
+    let space_token = tokenizer.token_to_id(SPACE_PIECE).ok_or_else(|| {
+        PolicyError::checkpoint(&tokenizer_path, format!("no {SPACE_PIECE:?} piece in the vocabulary"))
+    })?;
+
+    let device = opts.device.clone();
+    let files = checkpoint::safetensors_files(dir, "model")?;
+    let weights = Weights::open(&files)?;
+    let net = Prismatic::new(&cfg, !oft, weights.var_builder(DType::F32, &device)).map_err(at(&files[0]))?;
+    let vocab = net.llm().dims().vocab_size;
+    if cfg.pad_to_multiple_of >= vocab || cfg.n_action_bins < 2 || cfg.n_action_bins > vocab - cfg.pad_to_multiple_of {
+        return Err(PolicyError::checkpoint(
+            &config_path,
+            format!(
+                "pad_to_multiple_of {} / n_action_bins {} do not fit a vocabulary of {vocab}",
+                cfg.pad_to_multiple_of, cfg.n_action_bins
+            ),
+        ));
+    }
+    let action_tokenizer = ActionTokenizer::new(cfg.n_action_bins, vocab - cfg.pad_to_multiple_of);
+
+    let hidden = net.llm().dims().hidden_size;
+    let oft = if oft {
+        let head_path = one_file(dir, "action_head--")?;
+        let head = L1RegressionActionHead::new(hidden, read_pt(&head_path)?.var_builder(DType::F32, &device))
+            .map_err(at(&head_path))?;
+        let proprio_path = one_file(dir, "proprio_projector--")?;
+        let proprio = ProprioProjector::new(hidden, read_pt(&proprio_path)?.var_builder(DType::F32, &device))
+            .map_err(at(&proprio_path))?;
+        Some((head, proprio, head_path))
+    } else {
+        None
+    };
+
+    let mut unnorm_keys: Vec<String> = cfg.norm_stats.keys().cloned().collect();
+    unnorm_keys.sort();
+    let default_unnorm_key = match &opts.unnorm_key {
+        Some(k) if cfg.norm_stats.contains_key(k) => Some(k.clone()),
+        Some(k) => {
+            return Err(PolicyError::checkpoint(&stats_origin, format!("unnorm key {k:?} not in {unnorm_keys:?}")));
+        }
+        None if unnorm_keys.len() == 1 => Some(unnorm_keys[0].clone()),
+        None => None,
+    };
+    let reference_key = default_unnorm_key.clone().unwrap_or_else(|| unnorm_keys[0].clone());
+    let action_dim = cfg.norm_stats[&reference_key].action.dim();
+    let action_names = if action_dim == EEF_ACTION_NAMES.len() {
+        EEF_ACTION_NAMES.iter().map(|s| s.to_string()).collect()
+    } else {
+        Vec::new()
+    };
+    let camera = |name: &str| CameraSpec { name: name.into(), height: image_size, width: image_size, required: true };
+
+    let (family, cameras, state_dim, chunk_size, oft) = match oft {
+        None => (Family::OpenVla, vec![camera(PRIMARY_CAMERA)], None, 1, None),
+        Some((head, proprio, head_path)) => {
+            let (a, p) = (head.action_dim(), proprio.proprio_dim());
+            let platform = oft_platform(a, p).ok_or_else(|| {
+                PolicyError::checkpoint(&head_path, format!("no known OFT platform has {a}-D actions and {p}-D state"))
+            })?;
+            for (name, st) in &cfg.norm_stats {
+                let ok_action = st.action.dim() == a && st.action.bounds(platform.bounds).is_some();
+                let ok_proprio =
+                    st.proprio.as_ref().is_some_and(|s| s.dim() == p && s.bounds(platform.bounds).is_some());
+                if !ok_action || !ok_proprio {
+                    return Err(PolicyError::checkpoint(
+                        &stats_origin,
+                        format!(
+                            "{name}: statistics do not cover {a}-D actions and {p}-D proprio with the platform's bounds"
+                        ),
+                    ));
+                }
+            }
+            let cameras = platform.cameras.iter().map(|c| camera(c)).collect();
+            let oft =
+                Oft { action_head: head, proprio_projector: proprio, chunk: platform.chunk, bounds: platform.bounds };
+            (Family::OpenVlaOft, cameras, Some(p), platform.chunk, Some(oft))
+        }
+    };
+    let center_crop = cfg.center_crop.unwrap_or_else(|| {
+        // Image-augmented training (all LIBERO fine-tunes, every OFT release) needs the crop at
+        // inference; the OXE-pretrained base model must not get it.
+        oft.is_some() || cfg.norm_stats.keys().all(|k| k.contains("libero"))
+    });
+    let spec = PolicySpec {
+        family,
+        stage: Stage::Action,
+        cameras,
+        state_dim,
+        action_dim,
+        action_names,
+        chunk_size,
+        history_frames: 0,
+        num_steps: None,
+        noise_shape: None,
+        affordance: None,
+        needs_instruction: true,
+        normalized: true,
+        unnorm_keys,
+        default_unnorm_key,
+        dtype: "f32".into(),
+    };
+    Ok(OpenVla {
+        spec,
+        net,
+        oft,
+        tokenizer,
+        space_token,
+        stats: cfg.norm_stats,
+        action_tokenizer,
+        means,
+        stds,
+        image_size,
+        center_crop,
+        device,
+    })
+}
+
+impl OpenVla {
+    /// The network.
+    pub fn net(&self) -> &Prismatic {
+        &self.net
+    }
+
+    /// One camera image as the network's pixel values `[1, 6, S, S]`.
+    pub fn image_pixels(&self, img: &crate::policy::Image) -> Result<Tensor> {
+        img.check("image")?;
+        let s = self.image_size;
+        let mut v = Vec::with_capacity(6 * s * s);
+        self.pixel_values(img, &mut v);
+        Ok(Tensor::from_vec(v, (1, 6, s, s), &self.device)?)
+    }
+
+    /// Whether images get the 0.9-area centre crop.
+    pub fn center_crop(&self) -> bool {
+        self.center_crop
+    }
+
+    /// The prompt ids of an instruction: BOS + prompt, always ending in `▁`.
+    pub fn prompt_ids(&self, instruction: &Instruction) -> Result<Vec<u32>> {
+        let field = "observation.instruction";
+        let mut ids: Vec<u32> = match instruction {
+            Instruction::Text(text) => {
+                let prompt = format!("{PROMPT_PREFIX}{}{PROMPT_SUFFIX}", text.to_lowercase());
+                self.tokenizer
+                    .encode(prompt, true)
+                    .map_err(|e| PolicyError::Tokenizer(e.to_string()))?
+                    .get_ids()
+                    .to_vec()
+            }
+            Instruction::Tokens { ids, mask } => {
+                let vocab = self.net.llm().dims().vocab_size;
+                let mut out = Vec::with_capacity(ids.len());
+                for (i, (&id, _)) in ids.iter().zip(mask).enumerate().filter(|(_, (_, m))| **m) {
+                    match u32::try_from(id) {
+                        Ok(id) if (id as usize) < vocab => out.push(id),
+                        _ => {
+                            return Err(PolicyError::invalid(
+                                format!("{field}.tokens[{i}]"),
+                                format!("{id} is outside the vocabulary of {vocab}"),
+                            ));
+                        }
+                    }
+                }
+                out
+            }
+            Instruction::None => return Err(PolicyError::invalid(field, "the model needs an instruction")),
+        };
+        if ids.is_empty() {
+            return Err(PolicyError::invalid(field, "the prompt has no tokens"));
+        }
+        if ids.last() != Some(&self.space_token) {
+            ids.push(self.space_token);
+        }
+        Ok(ids)
+    }
+
+    /// One camera image -> `[6, S, S]` (DINO-normalised RGB, then SigLIP-normalised), CHW.
+    fn pixel_values(&self, img: &crate::policy::Image, out: &mut Vec<f32>) {
+        let s = self.image_size;
+        let rgb = preprocess::rgb8(img);
+        let rgb = if self.center_crop {
+            preprocess::center_crop_tf(&rgb, img.height, img.width, CENTER_CROP_AREA, s)
+        } else {
+            preprocess::resize_bicubic_pil(&rgb, img.height, img.width, s, s)
+        };
+        for (mean, std) in self.means.iter().zip(&self.stds) {
+            for c in 0..3 {
+                out.extend(rgb.iter().skip(c).step_by(3).map(|&v| (f32::from(v) / 255.0 - mean[c]) / std[c]));
+            }
+        }
+    }
+
+    fn job_stats(&self, key: &str) -> Result<&DatasetStats> {
+        self.stats.get(key).ok_or_else(|| PolicyError::Internal(format!("unnorm key {key:?} vanished")))
+    }
+
+    /// The multimodal sequences of a batch, left-padded to one length: `[B, S, H]` and the padding.
+    fn sequences(&self, jobs: &[&Job], vision: &Tensor, oft: Option<&Oft>) -> Result<(Tensor, Vec<usize>, Vec<usize>)> {
+        let llm = self.net.llm();
+        let hidden = llm.dims().hidden_size;
+        let mut seqs = Vec::with_capacity(jobs.len());
+        for (i, job) in jobs.iter().enumerate() {
+            let ids = Tensor::new(job.ids.as_slice(), &self.device)?.unsqueeze(0)?;
+            let text = llm.embed(&ids)?.squeeze(0)?;
+            let mut parts = vec![text.narrow(0, 0, 1)?, vision.get(i)?];
+            parts.push(text.narrow(0, 1, job.ids.len() - 1)?);
+            if let Some(oft) = oft {
+                // The action placeholders: their embeddings are zeroed, so their ids never matter.
+                let n_actions = oft.chunk * oft.action_head.action_dim();
+                parts.push(Tensor::zeros((n_actions, hidden), DType::F32, &self.device)?);
+                let stop = Tensor::new(&[OFT_STOP_TOKEN], &self.device)?.unsqueeze(0)?;
+                parts.push(llm.embed(&stop)?.squeeze(0)?);
+            }
+            seqs.push(Tensor::cat(&parts, 0)?);
+        }
+        let lens: Vec<usize> = seqs.iter().map(|s| s.dim(0)).collect::<candle_core::Result<_>>()?;
+        let max = lens.iter().copied().max().unwrap_or(0);
+        let pad: Vec<usize> = lens.iter().map(|l| max - l).collect();
+        let padded = seqs
+            .into_iter()
+            .zip(&pad)
+            .map(|(s, &p)| {
+                if p == 0 { Ok(s) } else { Tensor::cat(&[Tensor::zeros((p, hidden), DType::F32, &self.device)?, s], 0) }
+            })
+            .collect::<candle_core::Result<Vec<_>>>()?;
+        Ok((Tensor::stack(&padded, 0)?, pad, lens))
+    }
+
+    fn forward_openvla(&self, jobs: &[&Job], vision: &Tensor, events: &mut dyn EventSink) -> Result<Vec<Output>> {
+        let llm = self.net.llm();
+        let (xs, pad, _) = self.sequences(jobs, vision, None)?;
+        let (b_sz, seq_len, _) = xs.dims3()?;
+        let n_dims = self.job_stats(&jobs[0].unnorm_key)?.action.dim();
+        let mut cache = KvCache::new(llm.dims().num_layers, seq_len + n_dims);
+        let mut layout = SeqLayout { pad_left: pad, offset: 0, kind: AttentionKind::Causal };
+        let mut hidden = llm.forward(&xs, &layout, Some(&mut cache))?;
+        let mut tokens: Vec<Vec<u32>> = vec![Vec::with_capacity(n_dims); b_sz];
+        let mut normalized: Vec<Vec<f32>> = vec![Vec::with_capacity(n_dims); b_sz];
+        for dim in 0..n_dims {
+            let logits = llm.logits(&llama::last_position(&hidden)?)?;
+            let next = llama::argmax_rows(&logits)?;
+            for (item, &tok) in next.iter().enumerate() {
+                let a = self.action_tokenizer.decode(tok);
+                tokens[item].push(tok);
+                normalized[item].push(a);
+                let st = &self.job_stats(&jobs[item].unnorm_key)?.action;
+                let value = st.unnormalize(&normalized[item], Bounds::Q99, 0.0)[dim];
+                events.emit(Event::Token { item, step: 0, dim, token: i64::from(tok), value });
+            }
+            if dim + 1 < n_dims {
+                layout.offset = cache.len();
+                let ids = Tensor::new(next.as_slice(), &self.device)?.unsqueeze(1)?;
+                hidden = llm.forward(&llm.embed(&ids)?, &layout, Some(&mut cache))?;
+            }
+        }
+        let mut outputs = Vec::with_capacity(b_sz);
+        for (item, job) in jobs.iter().enumerate() {
+            let values = self.job_stats(&job.unnorm_key)?.action.unnormalize(&normalized[item], Bounds::Q99, 0.0);
+            let toks: Vec<i64> = tokens[item].iter().map(|&t| i64::from(t)).collect();
+            events.emit(Event::Step { item, index: 0, action: values.clone(), tokens: Some(toks.clone()) });
+            outputs.push(Output::Actions(ActionChunk { steps: 1, dim: n_dims, values, tokens: Some(toks) }));
+        }
+        Ok(outputs)
+    }
+
+    fn forward_oft(
+        &self,
+        oft: &Oft,
+        jobs: &[&Job],
+        vision: &Tensor,
+        events: &mut dyn EventSink,
+    ) -> Result<Vec<Output>> {
+        let llm = self.net.llm();
+        let hidden_size = llm.dims().hidden_size;
+        let b_sz = jobs.len();
+        let proprio: Vec<f32> = jobs.iter().flat_map(|j| j.proprio.iter().flatten().copied()).collect();
+        let p_dim = oft.proprio_projector.proprio_dim();
+        if proprio.len() != b_sz * p_dim {
+            return Err(PolicyError::Internal("a prepared OFT job has no state".into()));
+        }
+        let ptok = oft.proprio_projector.forward(&Tensor::from_vec(proprio, (b_sz, p_dim), &self.device)?)?;
+        let vision = Tensor::cat(&[vision.clone(), ptok.unsqueeze(1)?], 1)?;
+        let num_patches = vision.dim(1)?;
+        let (xs, pad, _) = self.sequences(jobs, &vision, Some(oft))?;
+        let layout = SeqLayout { pad_left: pad.clone(), offset: 0, kind: AttentionKind::Bidirectional };
+        let hidden = llm.forward(&xs, &layout, None)?;
+        let a_dim = oft.action_head.action_dim();
+        let n_actions = oft.chunk * a_dim;
+        let slices = jobs
+            .iter()
+            .enumerate()
+            .map(|(i, job)| {
+                // From the `▁` slot on: the state before each placeholder predicts it (shift by one).
+                let start = pad[i] + num_patches + job.ids.len() - 1;
+                hidden.get(i)?.narrow(0, start, n_actions)
+            })
+            .collect::<candle_core::Result<Vec<_>>>()?;
+        let actions_hidden = Tensor::stack(&slices, 0)?.reshape((b_sz, oft.chunk, a_dim * hidden_size))?;
+        let normalized: Vec<Vec<Vec<f32>>> = oft.action_head.forward(&actions_hidden)?.to_vec3()?;
+        let mut outputs = Vec::with_capacity(b_sz);
+        for (item, (job, chunk)) in jobs.iter().zip(normalized).enumerate() {
+            let st = &self.job_stats(&job.unnorm_key)?.action;
+            let mut values = Vec::with_capacity(n_actions);
+            for (index, a) in chunk.iter().enumerate() {
+                let action = st.unnormalize(a, oft.bounds, OFT_RANGE_EPS);
+                values.extend_from_slice(&action);
+                events.emit(Event::Step { item, index, action, tokens: None });
+            }
+            outputs.push(Output::Actions(ActionChunk { steps: oft.chunk, dim: a_dim, values, tokens: None }));
+        }
+        Ok(outputs)
+    }
+}
+
+impl Policy for OpenVla {
+    fn spec(&self) -> &PolicySpec {
+        &self.spec
+    }
+
+    fn prepare(&self, request: &Request) -> Result<Prepared> {
+        self.spec.validate(request)?;
+        let unnorm_key = match request.unnorm_key.clone().or_else(|| self.spec.default_unnorm_key.clone()) {
+            Some(k) => k,
+            None => {
+                return Err(PolicyError::invalid(
+                    "unnorm_key",
+                    format!("the model has several datasets, name one of {:?}", self.spec.unnorm_keys),
+                ));
+            }
+        };
+        let stats = self.job_stats(&unnorm_key)?;
+        let obs = &request.observation;
+        let mut pixels = Vec::with_capacity(self.spec.cameras.len() * 6 * self.image_size * self.image_size);
+        for cam in &self.spec.cameras {
+            let img = obs.image(&cam.name).ok_or_else(|| {
+                PolicyError::invalid(format!("observation.images[\"{}\"]", cam.name), "required camera is missing")
+            })?;
+            self.pixel_values(img, &mut pixels);
+        }
+        let ids = self.prompt_ids(&obs.instruction)?;
+        let proprio = match &self.oft {
+            Some(oft) => {
+                let state = obs.state.as_deref().ok_or_else(|| PolicyError::invalid("observation.state", "missing"))?;
+                let st = stats.proprio.as_ref().ok_or_else(|| {
+                    PolicyError::invalid("unnorm_key", format!("dataset {unnorm_key:?} has no proprio statistics"))
+                })?;
+                Some(st.normalize(state, oft.bounds))
+            }
+            None => None,
+        };
+        // Prompts of any length share a batch (left padding); only the decoded length must agree.
+        let key = BatchKey(vec![stats.action.dim() as u64]);
+        Ok(Prepared::new(key, Job { pixels, ids, unnorm_key, proprio }))
+    }
+
+    fn forward(&self, batch: &[&Prepared], events: &mut dyn EventSink) -> Result<Vec<Output>> {
+        if batch.is_empty() {
+            return Ok(Vec::new());
+        }
+        let jobs: Vec<&Job> = batch.iter().map(|p| p.get::<Job>()).collect::<Result<_>>()?;
+        let n_cams = self.spec.cameras.len();
+        let s = self.image_size;
+        let pixels: Vec<f32> = jobs.iter().flat_map(|j| j.pixels.iter().copied()).collect();
+        let pixels = Tensor::from_vec(pixels, (jobs.len() * n_cams, 6, s, s), &self.device)?;
+        let patches = self.net.patches(&pixels)?;
+        let (_, n, h) = patches.dims3()?;
+        // Several images: patch-dim concatenation in camera order.
+        let vision = patches.reshape((jobs.len(), n_cams * n, h))?;
+        match &self.oft {
+            None => self.forward_openvla(&jobs, &vision, events),
+            Some(oft) => self.forward_oft(oft, &jobs, &vision, events),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn action_tokens_decode_to_bin_centres() {
+        let t = ActionTokenizer::new(256, 32000);
+        assert!((t.decode(31999) - (-0.996_078_4)).abs() < 1e-6);
+        assert!(t.decode(31872).abs() < 1e-6);
+        assert!((t.decode(31745) - 0.996_078_4).abs() < 1e-6);
+        assert_eq!(t.decode(31744), t.decode(31745));
+        // Ids outside the action range saturate to the end bins.
+        assert_eq!(t.decode(100), t.decode(31745));
+        assert_eq!(t.decode(32050), t.decode(31999));
+    }
+
+    #[test]
+    fn unnormalisation_respects_the_mask() {
+        let st =
+            Stats { q01: vec![-2.0, 0.0], q99: vec![2.0, 1.0], min: None, max: None, mask: Some(vec![true, false]) };
+        assert_eq!(st.unnormalize(&[0.5, 0.5], Bounds::Q99, 0.0), vec![1.0, 0.5]);
+        assert_eq!(st.normalize(&[4.0, 0.25], Bounds::Q99), vec![1.0, 0.25]);
+        assert!(st.unnormalize(&[0.0, 0.0], Bounds::MinMax, 0.0) == vec![0.0, 0.0]);
+    }
+}
