@@ -101,6 +101,11 @@ impl Weights {
         Arc::new(Weights { origin: origin.into(), source: Source::ShapeOnly(shapes), consumed: Default::default() })
     }
 
+    /// The file (first shard) or name these weights came from, for error messages.
+    pub fn origin(&self) -> &Path {
+        &self.origin
+    }
+
     /// All keys, sorted.
     pub fn keys(&self) -> Vec<String> {
         let mut keys: Vec<String> = match &self.source {

@@ -10,6 +10,7 @@ pub mod error;
 pub mod nn;
 pub mod policies;
 pub mod policy;
+pub mod preprocess;
 pub mod sampling;
 
 pub use error::{PolicyError, Result};

@@ -7,6 +7,9 @@ use candle_core::Device;
 use crate::error::{PolicyError, Result};
 use crate::policy::{Family, Policy};
 
+pub mod lerobot;
+pub mod pi0;
+
 /// How to load a checkpoint directory.
 #[derive(Debug, Clone)]
 pub struct LoadOptions {
@@ -52,7 +55,10 @@ pub fn detect(dir: &Path) -> Result<Family> {
 }
 
 /// Loads any supported checkpoint directory.
-pub fn load(dir: &Path, _opts: &LoadOptions) -> Result<Box<dyn Policy>> {
+pub fn load(dir: &Path, opts: &LoadOptions) -> Result<Box<dyn Policy>> {
     let family = detect(dir)?;
-    Err(PolicyError::checkpoint(dir, format!("the {family} family is not implemented yet")))
+    match family {
+        Family::Pi0 | Family::Pi05 => Ok(Box::new(pi0::Pi0Policy::load(dir, opts.tokenizer.as_deref(), &opts.device)?)),
+        _ => Err(PolicyError::checkpoint(dir, format!("the {family} family is not implemented yet"))),
+    }
 }

@@ -1,0 +1,268 @@
+//! Gemma decoder stack as π0/π0.5 use it (LeRobot's `PiGemma`): "(1 + w)" RMSNorm or adaptive
+//! RMSNorm (adaRMS, scale/shift/gate from a conditioning vector) with gated residuals,
+//! grouped/multi-query attention over an explicit additive mask, RoPE from explicit positions,
+//! and an external per-layer K/V prefix that a later pass attends to.
+//!
+//! Reference: Gemma (arXiv:2403.08295); `transformers/models/gemma/modeling_gemma.py` and
+//! `lerobot/policies/pi_gemma.py` (lerobot 0.6.1).
+
+use candle_core::{D, Device, Result, Tensor};
+use candle_nn::{Linear, Module, VarBuilder, linear, linear_no_bias};
+
+use super::attention::attention;
+use super::rope::{self, RotaryEmbedding};
+
+/// Sizes of one Gemma stack (read from tensor shapes by the families that use it).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Config {
+    /// Width of the residual stream.
+    pub hidden_size: usize,
+    /// Width of the gated MLP.
+    pub intermediate_size: usize,
+    /// Decoder layers.
+    pub num_hidden_layers: usize,
+    /// Query heads.
+    pub num_attention_heads: usize,
+    /// Key/value heads.
+    pub num_key_value_heads: usize,
+    /// Size of one head.
+    pub head_dim: usize,
+    /// RMSNorm epsilon.
+    pub rms_norm_eps: f64,
+    /// RoPE base.
+    pub rope_theta: f64,
+    /// Width of the adaRMS conditioning vector; `None` for plain "(1 + w)" norms.
+    pub adarms_cond_dim: Option<usize>,
+}
+
+/// K/V of one layer, `[B, Hkv, L, D]`, K already rotated.
+#[derive(Debug, Clone)]
+pub struct LayerKv {
+    /// Keys after RoPE.
+    pub k: Tensor,
+    /// Values.
+    pub v: Tensor,
+}
+
+/// RMSNorm with Gemma's "(1 + w)" weight, or its adaptive variant.
+#[derive(Debug, Clone)]
+enum Norm {
+    /// `alpha = 1 + weight`, folded at load.
+    Plain { alpha: Tensor, eps: f32 },
+    /// `dense(cond) -> (scale, shift, gate)`.
+    Adaptive { dense: Linear, ones: Tensor, eps: f32 },
+}
+
+impl Norm {
+    fn new(cfg: &Config, vb: VarBuilder) -> Result<Self> {
+        let eps = cfg.rms_norm_eps as f32;
+        match cfg.adarms_cond_dim {
+            None => Ok(Norm::Plain { alpha: (vb.get(cfg.hidden_size, "weight")? + 1.0)?, eps }),
+            Some(cond_dim) => {
+                let dense = linear(cond_dim, 3 * cfg.hidden_size, vb.pp("dense"))?;
+                let ones = Tensor::ones(cfg.hidden_size, vb.dtype(), vb.device())?;
+                Ok(Norm::Adaptive { dense, ones, eps })
+            }
+        }
+    }
+
+    /// Normalised `xs` and, for the adaptive norm, the residual gate `[B, 1, W]`.
+    fn forward(&self, xs: &Tensor, cond: Option<&Tensor>) -> Result<(Tensor, Option<Tensor>)> {
+        match self {
+            Norm::Plain { alpha, eps } => Ok((candle_nn::ops::rms_norm(&xs.contiguous()?, alpha, *eps)?, None)),
+            Norm::Adaptive { dense, ones, eps } => {
+                let Some(cond) = cond else { candle_core::bail!("an adaptive RMSNorm needs a conditioning vector") };
+                let modulation = dense.forward(cond)?.unsqueeze(1)?;
+                let chunks = modulation.chunk(3, D::Minus1)?;
+                let normed = candle_nn::ops::rms_norm(&xs.contiguous()?, ones, *eps)?;
+                let ys = normed.broadcast_mul(&(&chunks[0] + 1.0)?)?.broadcast_add(&chunks[1])?;
+                Ok((ys, Some(chunks[2].clone())))
+            }
+        }
+    }
+}
+
+fn gated_residual(xs: &Tensor, ys: &Tensor, gate: Option<&Tensor>) -> Result<Tensor> {
+    match gate {
+        Some(g) => xs + ys.broadcast_mul(g)?,
+        None => xs + ys,
+    }
+}
+
+#[derive(Debug, Clone)]
+struct Attention {
+    q_proj: Linear,
+    k_proj: Linear,
+    v_proj: Linear,
+    o_proj: Linear,
+    num_heads: usize,
+    num_kv_heads: usize,
+    head_dim: usize,
+}
+
+impl Attention {
+    fn new(cfg: &Config, vb: VarBuilder) -> Result<Self> {
+        let (h, hd) = (cfg.hidden_size, cfg.head_dim);
+        Ok(Attention {
+            q_proj: linear_no_bias(h, cfg.num_attention_heads * hd, vb.pp("q_proj"))?,
+            k_proj: linear_no_bias(h, cfg.num_key_value_heads * hd, vb.pp("k_proj"))?,
+            v_proj: linear_no_bias(h, cfg.num_key_value_heads * hd, vb.pp("v_proj"))?,
+            o_proj: linear_no_bias(cfg.num_attention_heads * hd, h, vb.pp("o_proj"))?,
+            num_heads: cfg.num_attention_heads,
+            num_kv_heads: cfg.num_key_value_heads,
+            head_dim: hd,
+        })
+    }
+
+    fn forward(
+        &self,
+        xs: &Tensor,
+        cos_sin: &(Tensor, Tensor),
+        mask: &Tensor,
+        prefix: Option<&LayerKv>,
+    ) -> Result<(Tensor, LayerKv)> {
+        let (b_sz, seq_len, _) = xs.dims3()?;
+        let heads = |t: Tensor, n: usize| t.reshape((b_sz, seq_len, n, self.head_dim))?.transpose(1, 2);
+        let q = heads(self.q_proj.forward(xs)?, self.num_heads)?;
+        let k = heads(self.k_proj.forward(xs)?, self.num_kv_heads)?;
+        let v = heads(self.v_proj.forward(xs)?, self.num_kv_heads)?.contiguous()?;
+        let q = rope::apply(&q, &cos_sin.0, &cos_sin.1)?;
+        let k = rope::apply(&k, &cos_sin.0, &cos_sin.1)?;
+        let own = LayerKv { k, v };
+        let ys = match prefix {
+            Some(p) => {
+                let k = Tensor::cat(&[&p.k, &own.k], 2)?;
+                let v = Tensor::cat(&[&p.v, &own.v], 2)?;
+                attention(&q, &k, &v, Some(mask), (self.head_dim as f64).powf(-0.5))?
+            }
+            None => attention(&q, &own.k, &own.v, Some(mask), (self.head_dim as f64).powf(-0.5))?,
+        };
+        Ok((self.o_proj.forward(&ys)?, own))
+    }
+}
+
+#[derive(Debug, Clone)]
+struct Mlp {
+    gate_proj: Linear,
+    up_proj: Linear,
+    down_proj: Linear,
+}
+
+impl Mlp {
+    fn new(cfg: &Config, vb: VarBuilder) -> Result<Self> {
+        let (h, i) = (cfg.hidden_size, cfg.intermediate_size);
+        Ok(Mlp {
+            gate_proj: linear_no_bias(h, i, vb.pp("gate_proj"))?,
+            up_proj: linear_no_bias(h, i, vb.pp("up_proj"))?,
+            down_proj: linear_no_bias(i, h, vb.pp("down_proj"))?,
+        })
+    }
+}
+
+impl Module for Mlp {
+    fn forward(&self, xs: &Tensor) -> Result<Tensor> {
+        // gelu_pytorch_tanh: candle's `gelu` is the tanh approximation.
+        let gate = self.gate_proj.forward(xs)?.gelu()?;
+        self.down_proj.forward(&(gate * self.up_proj.forward(xs)?)?)
+    }
+}
+
+#[derive(Debug, Clone)]
+struct DecoderLayer {
+    input_layernorm: Norm,
+    self_attn: Attention,
+    post_attention_layernorm: Norm,
+    mlp: Mlp,
+}
+
+impl DecoderLayer {
+    fn new(cfg: &Config, vb: VarBuilder) -> Result<Self> {
+        Ok(DecoderLayer {
+            input_layernorm: Norm::new(cfg, vb.pp("input_layernorm"))?,
+            self_attn: Attention::new(cfg, vb.pp("self_attn"))?,
+            post_attention_layernorm: Norm::new(cfg, vb.pp("post_attention_layernorm"))?,
+            mlp: Mlp::new(cfg, vb.pp("mlp"))?,
+        })
+    }
+
+    fn forward(
+        &self,
+        xs: &Tensor,
+        cond: Option<&Tensor>,
+        cos_sin: &(Tensor, Tensor),
+        mask: &Tensor,
+        prefix: Option<&LayerKv>,
+    ) -> Result<(Tensor, LayerKv)> {
+        let (h, gate) = self.input_layernorm.forward(xs, cond)?;
+        let (h, kv) = self.self_attn.forward(&h, cos_sin, mask, prefix)?;
+        let xs = gated_residual(xs, &h, gate.as_ref())?;
+        let (h, gate) = self.post_attention_layernorm.forward(&xs, cond)?;
+        let h = self.mlp.forward(&h)?;
+        Ok((gated_residual(&xs, &h, gate.as_ref())?, kv))
+    }
+}
+
+/// A Gemma decoder stack without token embeddings (callers embed), loaded from the VarBuilder of
+/// `…model` (keys `layers.N.*` and, when `final_norm`, `norm.*`).
+#[derive(Debug, Clone)]
+pub struct Gemma {
+    layers: Vec<DecoderLayer>,
+    norm: Option<Norm>,
+    rotary: RotaryEmbedding,
+    cfg: Config,
+}
+
+impl Gemma {
+    /// Loads the layers and, if `final_norm`, the final norm (a pass whose output is discarded
+    /// does not need it).
+    pub fn new(cfg: &Config, final_norm: bool, vb: VarBuilder) -> Result<Self> {
+        let vb_l = vb.pp("layers");
+        let layers = (0..cfg.num_hidden_layers).map(|i| DecoderLayer::new(cfg, vb_l.pp(i))).collect::<Result<_>>()?;
+        let norm = if final_norm { Some(Norm::new(cfg, vb.pp("norm"))?) } else { None };
+        Ok(Gemma { layers, norm, rotary: RotaryEmbedding::new(cfg.head_dim, cfg.rope_theta), cfg: cfg.clone() })
+    }
+
+    /// The stack's sizes.
+    pub fn config(&self) -> &Config {
+        &self.cfg
+    }
+
+    /// Cos/sin tables for `positions` (shared by every layer of one pass).
+    pub fn rope_tables(&self, positions: &[Vec<i64>], dev: &Device) -> Result<(Tensor, Tensor)> {
+        self.rotary.tables(positions, dev)
+    }
+
+    /// Runs every layer over `xs` `[B, L, W]`, attending to `prefix[i]` (if given) followed by the
+    /// pass's own K/V under `mask` `[B, 1, L, P + L]`. Returns the hidden states before the final
+    /// norm and each layer's own K/V.
+    pub fn forward_layers(
+        &self,
+        xs: &Tensor,
+        cond: Option<&Tensor>,
+        cos_sin: &(Tensor, Tensor),
+        mask: &Tensor,
+        prefix: Option<&[LayerKv]>,
+    ) -> Result<(Tensor, Vec<LayerKv>)> {
+        if let Some(p) = prefix
+            && p.len() != self.layers.len()
+        {
+            candle_core::bail!("a K/V prefix of {} layers for a stack of {}", p.len(), self.layers.len());
+        }
+        let mut xs = xs.clone();
+        let mut kvs = Vec::with_capacity(self.layers.len());
+        for (i, layer) in self.layers.iter().enumerate() {
+            let (ys, kv) = layer.forward(&xs, cond, cos_sin, mask, prefix.map(|p| &p[i]))?;
+            xs = ys;
+            kvs.push(kv);
+        }
+        Ok((xs, kvs))
+    }
+
+    /// The final norm (adaptive stacks discard its gate).
+    pub fn final_norm(&self, xs: &Tensor, cond: Option<&Tensor>) -> Result<Tensor> {
+        match &self.norm {
+            Some(n) => Ok(n.forward(xs, cond)?.0),
+            None => candle_core::bail!("this Gemma stack was loaded without its final norm"),
+        }
+    }
+}
