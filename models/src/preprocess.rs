@@ -2,8 +2,8 @@
 //!
 //! The bilinear resize reproduces `torch.nn.functional.interpolate(mode="bilinear",
 //! align_corners=False, antialias=False)` on CPU float32 (source index `(dst + 0.5) * in/out - 0.5`
-//! clamped at 0, upper neighbour clamped to the last pixel, F32 weights), which is what the
-//! LeRobot / openpi `resize_with_pad` builds on.
+//! clamped at 0, upper neighbour clamped to the last pixel, F32 weights) to within one F32 ulp,
+//! which is what the LeRobot / openpi `resize_with_pad` builds on.
 
 /// HWC (interleaved RGB) → CHW (planar), any channel count.
 pub fn hwc_to_chw(hwc: &[f32], height: usize, width: usize, channels: usize) -> Vec<f32> {
@@ -24,7 +24,9 @@ fn taps(in_size: usize, out_size: usize) -> Vec<(usize, usize, f32, f32)> {
     let scale = in_size as f32 / out_size as f32;
     (0..out_size)
         .map(|i| {
-            let src = (scale * (i as f32 + 0.5) - 0.5).max(0.0);
+            // One rounding, as PyTorch's compiled kernel (a fused multiply-add): two roundings move
+            // the source coordinate by an ulp, which shifts upsampled pixels by up to 1e-5.
+            let src = scale.mul_add(i as f32 + 0.5, -0.5).max(0.0);
             let i0 = (src.floor() as usize).min(in_size - 1);
             let lambda1 = (src - i0 as f32).clamp(0.0, 1.0);
             let i1 = if i0 < in_size - 1 { i0 + 1 } else { i0 };
