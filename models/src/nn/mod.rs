@@ -1,5 +1,9 @@
 //! Building blocks shared by the families (transformer layers, attention with explicit masks,
 //! rotary embeddings, norms, vision towers).
 
+pub mod attention;
+pub mod gemma;
 pub mod llama;
+pub mod rope;
+pub mod siglip;
 pub mod timm_vit;

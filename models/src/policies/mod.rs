@@ -7,7 +7,9 @@ use candle_core::Device;
 use crate::error::{PolicyError, Result};
 use crate::policy::{Family, Policy};
 
+pub mod lerobot;
 pub mod openvla;
+pub mod pi0;
 
 /// How to load a checkpoint directory.
 #[derive(Debug, Clone)]
@@ -57,6 +59,7 @@ pub fn detect(dir: &Path) -> Result<Family> {
 pub fn load(dir: &Path, opts: &LoadOptions) -> Result<Box<dyn Policy>> {
     let family = detect(dir)?;
     match family {
+        Family::Pi0 | Family::Pi05 => Ok(Box::new(pi0::Pi0Policy::load(dir, opts.tokenizer.as_deref(), &opts.device)?)),
         Family::OpenVla | Family::OpenVlaOft => Ok(Box::new(openvla::load(dir, opts, family == Family::OpenVlaOft)?)),
         _ => Err(PolicyError::checkpoint(dir, format!("the {family} family is not implemented yet"))),
     }
