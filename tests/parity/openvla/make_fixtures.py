@@ -505,21 +505,22 @@ def llama_case(out_dir):
     )
     llm = LlamaForCausalLM(cfg).eval()
     randomize(llm, gen)
+    with torch.no_grad():  # weaker token embeddings: the context, not the last token, decides
+        llm.model.embed_tokens.weight *= 0.3
     round_bf16_(llm)
     save_file({k: v.to(torch.bfloat16).contiguous() for k, v in llm.state_dict().items()},
               os.path.join(out_dir, "model.safetensors"), metadata={"format": "pt"})
-    d = cfg.to_dict()
-    d.pop("_attn_implementation", None)
+    d = cfg.to_diff_dict()  # what save_pretrained writes
     d.pop("transformers_version", None)
     write_json(os.path.join(out_dir, "config.json"), dict(sorted(d.items())))
     prompts = [[1, 17, 42, 5, 88], [1, 3, 9, 27, 81, 50, 60, 70, 11, 12, 13, 95]]
     cases = []
     for ids in prompts:
         with torch.no_grad():
-            x = torch.tensor([ids])
-            logits = llm(x).logits[0, -1].float()
-            new = llm.generate(x, max_new_tokens=5, do_sample=False, pad_token_id=0, eos_token_id=None)[0, len(ids):]
-        cases.append({"input_ids": ids, "generated": new.tolist(), "last_logits": logits.tolist()})
+            out = llm.generate(torch.tensor([ids]), max_new_tokens=5, do_sample=False, pad_token_id=0,
+                               eos_token_id=None, return_dict_in_generate=True, output_scores=True)
+        new = out.sequences[0, len(ids):].tolist()
+        cases.append({"input_ids": ids, "generated": new, "step_logits": [s[0].float().tolist() for s in out.scores]})
     write_json(os.path.join(out_dir, "reference.json"), {"cases": cases})
 
 
