@@ -309,3 +309,37 @@ fn requests_are_validated_with_field_paths() -> Result<()> {
     assert_eq!(invalid_field(oft.prepare(&req).unwrap_err()), "observation.state");
     Ok(())
 }
+
+#[test]
+fn heads_converted_to_safetensors_load_like_the_pickles() -> Result<()> {
+    let dir = copy_dir(&fixtures().join("oft_tiny"), "st")?;
+    for stem in ["action_head--5_checkpoint", "proprio_projector--5_checkpoint"] {
+        let pt = dir.join(format!("{stem}.pt"));
+        let tensors: HashMap<String, Tensor> = candle_core::pickle::read_all_with_key(&pt, None)?
+            .into_iter()
+            .map(|(k, t)| (k.trim_start_matches("module.").to_string(), t))
+            .collect();
+        candle_core::safetensors::save(&tensors, dir.join(format!("{stem}.safetensors")))?;
+    }
+    // Both forms present: ambiguous, refused.
+    assert!(load_err(&dir, true).contains("several"));
+    for stem in ["action_head--5_checkpoint", "proprio_projector--5_checkpoint"] {
+        std::fs::remove_file(dir.join(format!("{stem}.pt")))?;
+    }
+    let converted = openvla::load(&dir, &LoadOptions::default(), true)?;
+    let released = openvla::load(&fixtures().join("oft_tiny"), &LoadOptions::default(), true)?;
+    let obs = Observation {
+        images: vec![(openvla::PRIMARY_CAMERA.into(), image()?), (openvla::WRIST_CAMERA.into(), image()?)],
+        state: Some(vec![0.1; 8]),
+        instruction: Instruction::Text("stack the cups".into()),
+        ..Default::default()
+    };
+    let req = Request { observation: obs, ..Default::default() };
+    let run = |p: &openvla::OpenVla| -> Result<Vec<a4a_models::Output>> {
+        let prepared = p.prepare(&req)?;
+        Ok(Device::Cpu.with_context(|| p.forward(&[&prepared], &mut a4a_models::NoEvents))?)
+    };
+    assert_eq!(run(&converted)?, run(&released)?);
+    std::fs::remove_dir_all(&dir)?;
+    Ok(())
+}

@@ -476,20 +476,26 @@ fn find_files(dir: &Path, prefix: &str, suffix: &str) -> Result<Vec<PathBuf>> {
     Ok(found)
 }
 
+/// The one `{prefix}*_checkpoint.pt` (as released) or `.safetensors` (converted) file of `dir`.
 fn one_file(dir: &Path, prefix: &str) -> Result<PathBuf> {
-    let found = find_files(dir, prefix, "_checkpoint.pt")?;
+    let mut found = find_files(dir, prefix, "_checkpoint.pt")?;
+    found.extend(find_files(dir, prefix, "_checkpoint.safetensors")?);
     match found.as_slice() {
         [one] => Ok(one.clone()),
-        [] => Err(PolicyError::checkpoint(dir, format!("no {prefix}*_checkpoint.pt"))),
+        [] => Err(PolicyError::checkpoint(dir, format!("no {prefix}*_checkpoint.pt (or .safetensors)"))),
         many => Err(PolicyError::checkpoint(
             dir,
-            format!("several {prefix}*_checkpoint.pt files ({}); keep the one to serve", many.len()),
+            format!("several {prefix}*_checkpoint files ({}); keep the one to serve", many.len()),
         )),
     }
 }
 
-/// The tensors of a PyTorch `.pt` state dict, DDP `module.` prefix removed.
-fn read_pt(path: &Path) -> Result<std::sync::Arc<Weights>> {
+/// The tensors of a head file: a PyTorch `.pt` state dict (zip pickle, DDP `module.` prefix
+/// removed) or a safetensors file without the prefix.
+fn read_head(path: &Path) -> Result<std::sync::Arc<Weights>> {
+    if path.extension().is_some_and(|e| e == "safetensors") {
+        return Weights::open(&[path.to_path_buf()]);
+    }
     let tensors = candle_core::pickle::read_all_with_key(path, None)
         .map_err(|e| PolicyError::checkpoint(path, format!("not a readable PyTorch state dict: {e}")))?;
     let map: HashMap<String, Tensor> =
@@ -587,10 +593,10 @@ pub fn load(dir: &Path, opts: &LoadOptions, oft: bool) -> Result<OpenVla> {
     let hidden = net.llm().dims().hidden_size;
     let oft = if oft {
         let head_path = one_file(dir, "action_head--")?;
-        let head = L1RegressionActionHead::new(hidden, read_pt(&head_path)?.var_builder(DType::F32, &device))
+        let head = L1RegressionActionHead::new(hidden, read_head(&head_path)?.var_builder(DType::F32, &device))
             .map_err(at(&head_path))?;
         let proprio_path = one_file(dir, "proprio_projector--")?;
-        let proprio = ProprioProjector::new(hidden, read_pt(&proprio_path)?.var_builder(DType::F32, &device))
+        let proprio = ProprioProjector::new(hidden, read_head(&proprio_path)?.var_builder(DType::F32, &device))
             .map_err(at(&proprio_path))?;
         Some((head, proprio, head_path))
     } else {

@@ -22,6 +22,7 @@ import math
 import os
 import sys
 from collections import OrderedDict
+from dataclasses import dataclass
 
 import numpy as np
 import timm
@@ -40,9 +41,20 @@ torch.set_num_threads(1)  # one reduction order, so that re-runs reproduce the f
 OUT = sys.argv[1] if len(sys.argv) > 1 else "fixtures/openvla"
 
 # ---- sizes ----------------------------------------------------------------------------------
-D_DINO, DEPTH_DINO = 128, 2  # 2 heads of 64; real 1024, 24
-D_SIG, DEPTH_SIG = 72, 3  # 1 head of 72; real 1152, 27 (mlp_ratio 3.7362 kept: hidden 269)
-HIDDEN, LAYERS, FFN = 128, 2, 160  # 1 head of 128; real 4096, 32, 11008
+@dataclass(frozen=True)
+class Dims:
+    """Widths and depths; head counts follow from the real head dims (64, 72, 128)."""
+
+    dino: int = 128  # 2 heads; real 1024
+    dino_depth: int = 2  # real 24
+    siglip: int = 72  # 1 head; real 1152 (mlp_ratio 3.7362 kept: hidden 269)
+    siglip_depth: int = 3  # real 27
+    hidden: int = 128  # 1 head; real 4096
+    layers: int = 2  # real 32
+    ffn: int = 160  # real 11008
+
+
+TINY = Dims()
 BASE_VOCAB, PAD_MULT = 640, 64  # real 32000, 64
 VOCAB = BASE_VOCAB + PAD_MULT  # 704 (real 32064)
 PAD_ID = BASE_VOCAB
@@ -203,13 +215,13 @@ def round_bf16_(module):
             p.copy_(p.to(torch.bfloat16).float())
 
 
-def tiny_llama_config(**kw):
+def llama_config(dims, **kw):
     return LlamaConfig(
         vocab_size=VOCAB,
-        hidden_size=HIDDEN,
-        intermediate_size=FFN,
-        num_hidden_layers=LAYERS,
-        num_attention_heads=HIDDEN // 128,
+        hidden_size=dims.hidden,
+        intermediate_size=dims.ffn,
+        num_hidden_layers=dims.layers,
+        num_attention_heads=dims.hidden // 128,
         pad_token_id=PAD_ID,
         attn_implementation="eager",
         **kw,
@@ -219,12 +231,15 @@ def tiny_llama_config(**kw):
 class Prismatic:
     """The fused DINOv2 + SigLIP backbone, the projector and the Llama decoder of one checkpoint."""
 
-    def __init__(self, seed):
+    def __init__(self, seed, dims=TINY):
         gen = torch.Generator().manual_seed(seed)
-        self.dino = make_vit("vit_large_patch14_reg4_dinov2", embed_dim=D_DINO, depth=DEPTH_DINO, num_heads=D_DINO // 64)
-        self.sig = make_vit("vit_so400m_patch14_siglip_224", embed_dim=D_SIG, depth=DEPTH_SIG, num_heads=D_SIG // 72)
-        self.projector = Projector(D_DINO + D_SIG, HIDDEN).eval()
-        self.llm = LlamaForCausalLM(tiny_llama_config()).eval()
+        self.dims = dims
+        self.dino = make_vit("vit_large_patch14_reg4_dinov2", embed_dim=dims.dino, depth=dims.dino_depth,
+                             num_heads=dims.dino // 64)
+        self.sig = make_vit("vit_so400m_patch14_siglip_224", embed_dim=dims.siglip, depth=dims.siglip_depth,
+                            num_heads=dims.siglip // 72)
+        self.projector = Projector(dims.dino + dims.siglip, dims.hidden).eval()
+        self.llm = LlamaForCausalLM(llama_config(dims)).eval()
         for m in (self.dino, self.sig, self.projector, self.llm):
             randomize(m, gen)
         with torch.no_grad():  # make greedy decoding land on action tokens most of the time
@@ -405,6 +420,16 @@ def write_checkpoint(model_dir, prismatic, norm_stats, tok, shards):
     tok.save(os.path.join(model_dir, "tokenizer.json"))
 
 
+def write_oft_heads(model_dir, action_head, proprio_projector, step):
+    """DDP state dicts as finetune.py saves them: "module." prefix, bf16 head, f32 proprio projector."""
+    head_sd = OrderedDict(("module." + k, v.to(torch.bfloat16).contiguous().clone())
+                          for k, v in action_head.state_dict().items())
+    proprio_sd = OrderedDict(("module." + k, v.float().contiguous().clone())
+                             for k, v in proprio_projector.state_dict().items())
+    torch.save(head_sd, os.path.join(model_dir, f"action_head--{step}_checkpoint.pt"))
+    torch.save(proprio_sd, os.path.join(model_dir, f"proprio_projector--{step}_checkpoint.pt"))
+
+
 def prompt_ids(tok, instruction):
     ids = tok.encode(OPENVLA_PROMPT.format(instruction.lower())).ids
     space = tok.token_to_id(SPACE)
@@ -469,7 +494,7 @@ def oft_case(model, action_head, proprio_projector, tok, items, norm_stats):
             hidden = model.llm(inputs_embeds=seq, attention_mask=full, output_hidden_states=True).hidden_states[-1]
             num_patches = vision.shape[1]
             start = num_patches + num_prompt_tokens  # the 29871 position: the slice is shifted by one
-            actions_hidden = hidden[:, start : start + n_actions].reshape(1, CHUNK, ACTION_DIM * HIDDEN)
+            actions_hidden = hidden[:, start : start + n_actions].reshape(1, CHUNK, ACTION_DIM * model.dims.hidden)
             normalized = action_head.model(actions_hidden).reshape(CHUNK, ACTION_DIM).float().numpy()
         actions = unnormalize(normalized, st["action"], eps=1e-8)
         out.append({
@@ -559,8 +584,8 @@ def main():
     # OFT: merged weights + L1 head + proprio projector, two cameras, dataset_statistics.json.
     oft = Prismatic(seed=12)
     gen = torch.Generator().manual_seed(13)
-    action_head = L1RegressionActionHead(HIDDEN, ACTION_DIM).eval()
-    proprio_projector = ProprioProjector(HIDDEN, PROPRIO_DIM).eval()
+    action_head = L1RegressionActionHead(TINY.hidden, ACTION_DIM).eval()
+    proprio_projector = ProprioProjector(TINY.hidden, PROPRIO_DIM).eval()
     randomize(action_head, gen)
     randomize(proprio_projector, gen)
     round_bf16_(action_head)
@@ -573,14 +598,7 @@ def main():
     oft_dir = os.path.join(OUT, "oft_tiny")
     write_checkpoint(oft_dir, oft, stale, tok, shards=1)  # dataset_statistics.json overrides these
     write_json(os.path.join(oft_dir, "dataset_statistics.json"), oft_stats)
-    step = 5
-    # DDP state dicts as finetune.py saves them: "module." prefix, bf16 head, f32 proprio projector.
-    head_sd = OrderedDict(("module." + k, v.to(torch.bfloat16).contiguous().clone())
-                          for k, v in action_head.state_dict().items())
-    proprio_sd = OrderedDict(("module." + k, v.float().contiguous().clone())
-                             for k, v in proprio_projector.state_dict().items())
-    torch.save(head_sd, os.path.join(oft_dir, f"action_head--{step}_checkpoint.pt"))
-    torch.save(proprio_sd, os.path.join(oft_dir, f"proprio_projector--{step}_checkpoint.pt"))
+    write_oft_heads(oft_dir, action_head, proprio_projector, step=5)
     lo, hi = np.array(oft_stats["libero_tiny_no_noops"]["proprio"]["q01"]), np.array(
         oft_stats["libero_tiny_no_noops"]["proprio"]["q99"])
     states = [
