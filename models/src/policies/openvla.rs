@@ -503,8 +503,8 @@ fn read_head(path: &Path) -> Result<std::sync::Arc<Weights>> {
     Ok(Weights::from_tensors(path, map))
 }
 
-/// Turns a candle error raised while building a network into a checkpoint error naming `path`
-/// (candle errors from [`Weights`] already name the file and key).
+/// Turns a candle error raised while building a network into a checkpoint error naming the
+/// model directory (errors from [`Weights`] name the file, the key and the shapes).
 fn at(path: &Path) -> impl Fn(candle_core::Error) -> PolicyError + '_ {
     move |e| PolicyError::checkpoint(path, e.to_string())
 }
@@ -577,7 +577,7 @@ pub fn load(dir: &Path, opts: &LoadOptions, oft: bool) -> Result<OpenVla> {
     let device = opts.device.clone();
     let files = checkpoint::safetensors_files(dir, "model")?;
     let weights = Weights::open(&files)?;
-    let net = Prismatic::new(&cfg, !oft, weights.var_builder(DType::F32, &device)).map_err(at(&files[0]))?;
+    let net = Prismatic::new(&cfg, !oft, weights.var_builder(DType::F32, &device)).map_err(at(dir))?;
     let vocab = net.llm().dims().vocab_size;
     if cfg.pad_to_multiple_of >= vocab || cfg.n_action_bins < 2 || cfg.n_action_bins > vocab - cfg.pad_to_multiple_of {
         return Err(PolicyError::checkpoint(
@@ -594,10 +594,10 @@ pub fn load(dir: &Path, opts: &LoadOptions, oft: bool) -> Result<OpenVla> {
     let oft = if oft {
         let head_path = one_file(dir, "action_head--")?;
         let head = L1RegressionActionHead::new(hidden, read_head(&head_path)?.var_builder(DType::F32, &device))
-            .map_err(at(&head_path))?;
+            .map_err(at(dir))?;
         let proprio_path = one_file(dir, "proprio_projector--")?;
         let proprio = ProprioProjector::new(hidden, read_head(&proprio_path)?.var_builder(DType::F32, &device))
-            .map_err(at(&proprio_path))?;
+            .map_err(at(dir))?;
         Some((head, proprio, head_path))
     } else {
         None
