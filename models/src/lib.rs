@@ -7,6 +7,7 @@
 pub mod batch_io;
 pub mod checkpoint;
 pub mod error;
+pub mod flax;
 pub mod nn;
 pub mod policies;
 pub mod policy;
