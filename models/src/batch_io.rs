@@ -9,7 +9,11 @@
 //!   `observation.language.tokens` int64 `[B,L]` + `observation.language.attention_mask`
 //!   (uint8 or bool `[B,L]`);
 //! - stage one: `observation.points` float32 `[B,N,C,3]` and optionally
-//!   `observation.points_valid` (uint8 or bool `[B,N]`).
+//!   `observation.points_valid` (uint8 or bool `[B,N]`);
+//! - earlier frames (models with an observation window, e.g. Octo): `history.<k>.` followed by
+//!   the names above (`history.<k>.observation.images.<camera>`, `history.<k>.observation.state`),
+//!   k = 0 the oldest, and optionally `history.<k>.valid` (uint8 or bool `[B]`): sample b gets
+//!   frame k in its `Observation::history` only where it is non-zero (default: all valid).
 //!
 //! Outputs: `action` float32 `[B,chunk,dim]` in robot units, `action_tokens` int64
 //! `[B,chunk*dim]` for token models, `tracks` float32 `[B,N,H,3]` and `tracks_valid` uint8
@@ -22,7 +26,7 @@ use safetensors::SafeTensors;
 use safetensors::tensor::{Dtype, TensorView};
 
 use crate::error::{PolicyError, Result};
-use crate::policy::{Image, Instruction, Noise, Output, PointQuery, Policy, Prepared, Request};
+use crate::policy::{Frame, Image, Instruction, Noise, Output, PointQuery, Policy, Prepared, Request};
 
 /// Per-batch settings of [`read_requests`] that the file does not carry.
 #[derive(Debug, Clone, Default)]
@@ -38,6 +42,7 @@ pub struct BatchOptions {
 }
 
 const IMAGE_PREFIX: &str = "observation.images.";
+const HISTORY_PREFIX: &str = "history.";
 
 /// Reads a batch file into one [`Request`] per sample.
 pub fn read_requests(path: &Path, policy: &dyn Policy, opts: &BatchOptions) -> Result<Vec<Request>> {
@@ -58,6 +63,7 @@ pub fn read_requests(path: &Path, policy: &dyn Policy, opts: &BatchOptions) -> R
 
     let mut names: Vec<String> = st.names().into_iter().map(str::to_string).collect();
     names.sort();
+    let mut history: std::collections::BTreeMap<usize, (Vec<Frame>, Vec<bool>)> = Default::default();
     for name in &names {
         let view = st.tensor(name).map_err(|e| err(e.to_string()))?;
         let shape = view.shape().to_vec();
@@ -78,6 +84,39 @@ pub fn read_requests(path: &Path, policy: &dyn Policy, opts: &BatchOptions) -> R
             let rows = f32_rows(&view).map_err(|r| err(format!("{name}: {r}")))?;
             for (req, row) in requests.iter_mut().zip(rows) {
                 req.sampling.noise = Some(Noise { shape: shape[1..].to_vec(), values: row });
+            }
+        } else if let Some(rest) = name.strip_prefix(HISTORY_PREFIX) {
+            let (k, field) = rest
+                .split_once('.')
+                .and_then(|(k, f)| k.parse::<usize>().ok().map(|k| (k, f)))
+                .ok_or_else(|| err(format!("{name}: expected history.<k>.<name>")))?;
+            let frames = history.entry(k).or_insert_with(|| (vec![Frame::default(); batch], vec![true; batch]));
+            if let Some(camera) = field.strip_prefix(IMAGE_PREFIX) {
+                for (i, frame) in frames.0.iter_mut().enumerate() {
+                    let img = image_item(&view, i).map_err(|r| err(format!("{name}: {r}")))?;
+                    frame.images.push((camera.to_string(), img));
+                }
+            } else if field == "observation.state" {
+                let rows = f32_rows(&view).map_err(|r| err(format!("{name}: {r}")))?;
+                for (frame, row) in frames.0.iter_mut().zip(rows) {
+                    frame.state = Some(row);
+                }
+            } else if field == "valid" {
+                frames.1 = bool_rows(&view)
+                    .map_err(|r| err(format!("{name}: {r}")))?
+                    .iter()
+                    .map(|r| r.iter().all(|&b| b))
+                    .collect();
+            } else {
+                return Err(err(format!("{name}: unknown history field")));
+            }
+        }
+    }
+    // Oldest first; a sample skips the frames marked invalid for it.
+    for (frames, valid) in history.into_values() {
+        for ((req, frame), ok) in requests.iter_mut().zip(frames).zip(valid) {
+            if ok {
+                req.observation.history.push(frame);
             }
         }
     }
