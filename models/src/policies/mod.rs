@@ -1,5 +1,7 @@
 //! One module per model family, and [`load`], which recognises a checkpoint directory.
 
+pub mod octo;
+
 use std::path::{Path, PathBuf};
 
 use candle_core::Device;
@@ -52,7 +54,9 @@ pub fn detect(dir: &Path) -> Result<Family> {
 }
 
 /// Loads any supported checkpoint directory.
-pub fn load(dir: &Path, _opts: &LoadOptions) -> Result<Box<dyn Policy>> {
-    let family = detect(dir)?;
-    Err(PolicyError::checkpoint(dir, format!("the {family} family is not implemented yet")))
+pub fn load(dir: &Path, opts: &LoadOptions) -> Result<Box<dyn Policy>> {
+    match detect(dir)? {
+        Family::Octo => Ok(Box::new(octo::load(dir, opts)?)),
+        family => Err(PolicyError::checkpoint(dir, format!("the {family} family is not implemented yet"))),
+    }
 }
