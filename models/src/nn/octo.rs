@@ -626,19 +626,22 @@ impl Group {
     }
 }
 
-/// The token groups of one layout, as `OctoTransformer.__call__` builds them.
-pub fn groups(cfg: &OctoConfig, present: &[bool]) -> Vec<Group> {
+/// The token groups of one layout, as `OctoTransformer.__call__` builds them: `image_tokens[i]`
+/// is the token count of image tokenizer i, or `None` when its camera is absent (group skipped).
+pub fn groups(cfg: &OctoConfig, image_tokens: &[Option<usize>], text_tokens: usize) -> Vec<Group> {
     let task_rules = vec![("task_*".to_string(), Rule::Causal)];
     let obs_rules = vec![("task_*".to_string(), Rule::Causal), ("obs_*".to_string(), Rule::Causal)];
     let lang_group = format!("task_{}", cfg.language);
-    let mut out = vec![Group { name: lang_group.clone(), tokens: TEXT_TOKENS_UNSET, prefix: true, rules: task_rules }];
-    for (tok, _) in cfg.image_tokenizers.iter().zip(present).filter(|(_, p)| **p) {
-        out.push(Group { name: format!("obs_{}", tok.name), tokens: 0, prefix: false, rules: obs_rules.clone() });
+    let mut out = vec![Group { name: lang_group.clone(), tokens: text_tokens, prefix: true, rules: task_rules }];
+    for (tok, n) in cfg.image_tokenizers.iter().zip(image_tokens) {
+        if let Some(n) = n {
+            out.push(Group { name: format!("obs_{}", tok.name), tokens: *n, prefix: false, rules: obs_rules.clone() });
+        }
     }
     if cfg.repeat_task_tokens {
         out.push(Group {
             name: format!("obs_{lang_group}"),
-            tokens: TEXT_TOKENS_UNSET,
+            tokens: text_tokens,
             prefix: false,
             rules: obs_rules.clone(),
         });
@@ -651,9 +654,6 @@ pub fn groups(cfg: &OctoConfig, present: &[bool]) -> Vec<Group> {
     }
     out
 }
-
-/// Placeholder token count of the language groups until the text length is known.
-const TEXT_TOKENS_UNSET: usize = 0;
 
 /// The static (L, L) attention rules: entry `i * L + j` says whether token i may attend token j
 /// (`BlockTransformer.generate_attention_mask` before the padding mask).
@@ -823,18 +823,11 @@ impl OctoModel {
         self.t5.forward(input_ids, attention_mask)
     }
 
-    /// The token groups of a layout, with their token counts.
+    /// The token groups of a layout (`present[i]`: camera of image tokenizer i is there).
     pub fn groups(&self, present: &[bool]) -> Vec<Group> {
-        let mut gs = groups(&self.cfg, present);
-        let mut images = self.image_tokenizers.iter().zip(present).filter(|(_, p)| **p).map(|(t, _)| t.tokens);
-        for g in gs.iter_mut() {
-            if g.name.ends_with(&format!("task_{}", self.cfg.language)) {
-                g.tokens = self.text_tokens;
-            } else if g.name.starts_with("obs_") {
-                g.tokens = images.next().unwrap_or(0);
-            }
-        }
-        gs
+        let tokens: Vec<Option<usize>> =
+            self.image_tokenizers.iter().zip(present).map(|(t, p)| p.then_some(t.tokens)).collect();
+        groups(&self.cfg, &tokens, self.text_tokens)
     }
 
     /// Tokenizers → block transformer → readout embeddings (`OctoTransformer.__call__`).

@@ -776,3 +776,44 @@ impl Policy for OctoPolicy {
         Ok(outputs)
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn stats() -> ActionStats {
+        ActionStats {
+            mean: vec![1.0, -2.0, 0.5],
+            std: vec![2.0, 0.5, 4.0],
+            p01: vec![-1.0, 0.0, 10.0],
+            p99: vec![3.0, 1.0, 20.0],
+            mask: vec![true, true, false],
+        }
+    }
+
+    #[test]
+    fn unnormalize_leaves_masked_dims_raw() {
+        let s = stats();
+        assert_eq!(s.unnormalize(&[1.0, 2.0, 0.25, 9.0], Normalization::Normal), vec![3.0, -1.0, 0.25]);
+        assert_eq!(s.unnormalize(&[0.0, -1.0, 0.25], Normalization::Bounds), vec![1.0, 0.0, 0.25]);
+    }
+
+    #[test]
+    fn statistics_parse_both_layouts() {
+        let multi = serde_json::json!({"a": {"action": {"mean": [0.0], "std": [1.0]}}, "b": {"proprio": {}}});
+        let one = serde_json::json!({"action": {"mean": [0.0, 1.0], "std": [1.0, 1.0], "mask": [true, false]}});
+        let dir = std::env::temp_dir().join(format!("a4a-octo-stats-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let (pm, po) = (dir.join("m.json"), dir.join("o.json"));
+        std::fs::write(&pm, multi.to_string()).unwrap();
+        std::fs::write(&po, one.to_string()).unwrap();
+        assert_eq!(read_statistics(&pm).unwrap().keys().collect::<Vec<_>>(), ["a"]);
+        let o = read_statistics(&po).unwrap();
+        assert_eq!(o["default"].mask, vec![true, false]);
+        let bad = serde_json::json!({"a": {"action": {"mean": [0.0, 1.0], "std": [1.0]}}});
+        std::fs::write(&pm, bad.to_string()).unwrap();
+        let err = read_statistics(&pm).unwrap_err().to_string();
+        assert!(err.contains("m.json") && err.contains("a.action"), "{err}");
+        std::fs::remove_dir_all(&dir).ok();
+    }
+}
