@@ -8,6 +8,7 @@ pub mod affordance;
 pub mod batch_io;
 pub mod checkpoint;
 pub mod error;
+pub mod flax;
 pub mod geometry;
 pub mod nn;
 pub mod policies;

@@ -4,6 +4,8 @@
 pub mod attention;
 pub mod gemma;
 pub mod llama;
+pub mod octo;
 pub mod rope;
 pub mod siglip;
+pub mod t5;
 pub mod timm_vit;

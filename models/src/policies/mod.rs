@@ -8,6 +8,7 @@ use crate::error::{PolicyError, Result};
 use crate::policy::{Family, Policy};
 
 pub mod lerobot;
+pub mod octo;
 pub mod openvla;
 pub mod pi0;
 
@@ -61,6 +62,6 @@ pub fn load(dir: &Path, opts: &LoadOptions) -> Result<Box<dyn Policy>> {
     match family {
         Family::Pi0 | Family::Pi05 => Ok(Box::new(pi0::Pi0Policy::load(dir, opts.tokenizer.as_deref(), &opts.device)?)),
         Family::OpenVla | Family::OpenVlaOft => Ok(Box::new(openvla::load(dir, opts, family == Family::OpenVlaOft)?)),
-        _ => Err(PolicyError::checkpoint(dir, format!("the {family} family is not implemented yet"))),
+        Family::Octo => Ok(Box::new(octo::load(dir, opts)?)),
     }
 }
