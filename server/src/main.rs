@@ -5,6 +5,7 @@ use anyhow::Context;
 use clap::{Parser, Subcommand};
 
 mod predict;
+mod transfer;
 
 /// The a4a inference server.
 #[derive(Parser)]
@@ -20,6 +21,8 @@ enum Command {
     Serve(ServeArgs),
     /// Run a model on a safetensors batch of LeRobot-named inputs and write the outputs.
     Predict(predict::PredictArgs),
+    /// Turn a stage-one (affordance) checkpoint into the stage-two initialisation, natively.
+    Transfer(transfer::TransferArgs),
 }
 
 fn main() -> anyhow::Result<()> {
@@ -30,6 +33,7 @@ fn main() -> anyhow::Result<()> {
     match Cli::parse().command {
         Command::Serve(args) => serve(args),
         Command::Predict(args) => predict::run(args),
+        Command::Transfer(args) => transfer::run(args),
     }
 }
 

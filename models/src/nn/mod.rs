@@ -1,2 +1,11 @@
 //! Building blocks shared by the families (transformer layers, attention with explicit masks,
 //! rotary embeddings, norms, vision towers).
+
+pub mod attention;
+pub mod gemma;
+pub mod llama;
+pub mod octo;
+pub mod rope;
+pub mod siglip;
+pub mod t5;
+pub mod timm_vit;
