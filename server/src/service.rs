@@ -314,8 +314,9 @@ impl PolicyApi {
         let model = inner.model(call, &req.model)?;
         model.expect_stage(Stage::Affordance, "PredictAffordance")?;
         let fit_options = if req.fit_rigid_motion {
-            fit::check_available()?;
-            Some(req.fit.unwrap_or_default())
+            let options = req.fit.unwrap_or_default();
+            fit::check_options(&options)?;
+            Some(options)
         } else {
             None
         };

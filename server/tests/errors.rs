@@ -239,12 +239,12 @@ async fn query_points_of_the_wrong_count() {
 }
 
 #[tokio::test]
-async fn rigid_motion_fitting_is_not_in_this_build() {
+async fn rigid_fit_inlier_threshold_must_be_a_distance() {
     let s = setup().await;
-    let req = pb::AffordanceRequest { fit_rigid_motion: true, ..affordance_request("aff", vec![0.0; 12]) };
+    let fit = Some(pb::RigidFitOptions { robust: true, inlier_threshold: -1.0 });
+    let req = pb::AffordanceRequest { fit_rigid_motion: true, fit, ..affordance_request("aff", vec![0.0; 12]) };
     let r = s.client.predict_affordance(req).await;
-    s.expect(r, Code::FailedPrecondition, "fit_rigid_motion: rigid-motion fitting is not available in this build")
-        .await;
+    s.expect(r, Code::InvalidArgument, "fit.inlier_threshold").await;
 }
 
 #[tokio::test]
@@ -282,6 +282,19 @@ async fn predict_affordance_end_to_end() {
     assert!(resp.motions.is_empty());
     assert_eq!(resp.timing.unwrap().batch_size, 1);
     assert_eq!(s.affordance.batches().len(), 1);
+
+    // The double moves every point by the same offset per step: a pure translation.
+    let xyz: Vec<f32> = (0..12).map(|v| v as f32 * 0.1).collect();
+    let req = pb::AffordanceRequest { fit_rigid_motion: true, ..affordance_request("aff", xyz) };
+    let resp = s.client.predict_affordance(req).await.unwrap();
+    let tracks = resp.tracks.unwrap();
+    assert_eq!(resp.motions.len(), tracks.frames as usize);
+    for m in &resp.motions {
+        assert_eq!(m.rotation.len(), 4);
+        assert_eq!(m.translation.len(), 3);
+        // Two points cannot fix a rotation: the fit says so rather than inventing one.
+        assert!(m.degenerate, "{m:?}");
+    }
     s.server.shutdown().await.unwrap();
 }
 
