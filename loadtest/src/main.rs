@@ -62,9 +62,9 @@ struct Args {
     /// Image height (default: each camera's working height).
     #[arg(long)]
     image_height: Option<u32>,
-    /// Only the required cameras (default: every camera the model reads).
-    #[arg(long)]
-    required_cameras_only: bool,
+    /// Cameras to send, comma-separated (default: every camera the model reads).
+    #[arg(long, value_delimiter = ',')]
+    cameras: Vec<String>,
     /// Call PredictStream instead of Predict.
     #[arg(long)]
     stream: bool,
@@ -185,8 +185,11 @@ fn pattern(width: u32, height: u32, seed: u8) -> image::RgbImage {
 fn build_request(args: &Args, info: &pb::ModelInfo) -> anyhow::Result<(pb::PredictRequest, String)> {
     let mut obs = a4a_client::Observation::new();
     let mut described = Vec::new();
+    if let Some(unknown) = args.cameras.iter().find(|c| !info.cameras.iter().any(|m| &m.name == *c)) {
+        bail!("--cameras: the model has no camera {unknown:?}");
+    }
     for (i, cam) in info.cameras.iter().enumerate() {
-        if args.required_cameras_only && !cam.required {
+        if !args.cameras.is_empty() && !args.cameras.contains(&cam.name) {
             continue;
         }
         let (w, h) = (args.image_width.unwrap_or(cam.width), args.image_height.unwrap_or(cam.height));

@@ -151,7 +151,7 @@ impl Inner {
     }
 
     /// Queues a unary job and waits for it, honouring the caller's deadline.
-    async fn run_unary(&self, call: &Call, admitted: Admitted) -> Result<(Finished, Admitted2), ServeError> {
+    async fn run_unary(&self, call: &Call, admitted: Admitted) -> Result<(Finished, JobContext), ServeError> {
         let (tx, rx) = oneshot::channel();
         let Admitted { model, prepared, preprocess, points, reservation } = admitted;
         reservation.submit(Job {
@@ -168,12 +168,12 @@ impl Inner {
             None => rx.await,
         };
         let finished = waited.map_err(|_| ServeError::Unavailable("the model thread stopped".into()))??;
-        Ok((finished, Admitted2 { model, preprocess, points }))
+        Ok((finished, JobContext { model, preprocess, points }))
     }
 }
 
-/// What is left of an [`Admitted`] job after it ran.
-struct Admitted2 {
+/// What the handler keeps of an admitted job while it runs.
+struct JobContext {
     model: Arc<Model>,
     preprocess: Duration,
     points: Option<PointQuery>,
@@ -287,7 +287,7 @@ impl PolicyApi {
         &self,
         call: &mut Call,
         req: pb::PredictRequest,
-    ) -> Result<(Admitted2, mpsc::UnboundedReceiver<JobEvent>), ServeError> {
+    ) -> Result<(JobContext, mpsc::UnboundedReceiver<JobEvent>), ServeError> {
         let inner = &self.inner;
         let model = inner.model(call, &req.model)?;
         model.expect_stage(Stage::Action, "PredictStream")?;
@@ -302,7 +302,7 @@ impl PolicyApi {
             deadline: call.deadline,
             reply: Reply::Stream(tx),
         });
-        Ok((Admitted2 { model, preprocess, points }, rx))
+        Ok((JobContext { model, preprocess, points }, rx))
     }
 
     async fn predict_affordance_inner(
