@@ -15,7 +15,7 @@
 //! never yields NaN: the result is flagged, with the identity rotation and the mean displacement.
 //! Computation is in f64; point tracks arrive as f32.
 
-use nalgebra::{Isometry3, Matrix3, Point3, Translation3, UnitQuaternion, Vector3};
+use nalgebra::{Isometry3, Matrix3, Point3, Rotation3, Translation3, UnitQuaternion, Vector3};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
@@ -141,38 +141,34 @@ pub fn fit_rigid_robust(src: &[Point3<f64>], dst: &[Point3<f64>], valid: &[bool]
     let tau = opts.inlier_threshold.max(f64::MIN_POSITIVE);
     let tau2 = tau * tau;
     let mut rng = ChaCha8Rng::seed_from_u64(opts.seed);
-    let mut best: Option<(f64, usize, RigidMotion)> = None;
+    let mut best: Option<(f64, usize, Matrix3<f64>, Vector3<f64>)> = None;
     let mut needed = opts.max_iterations;
     let mut iter = 0;
     while iter < needed.min(opts.max_iterations) {
         iter += 1;
         let sample = sample_three(&mut rng, idx.len()).map(|k| idx[k]);
-        let w = mask(&sample);
-        let m = fit_weighted(src, dst, &w);
-        if m.degenerate {
-            continue;
-        }
+        let Some((r, t)) = minimal_fit(src, dst, sample) else { continue };
         let (cost, count) = idx.iter().fold((0.0, 0usize), |(c, k), &i| {
-            let r2 = (m.apply(&src[i]) - dst[i]).norm_squared();
+            let r2 = (r * src[i].coords + t - dst[i].coords).norm_squared();
             if r2 < tau2 { (c + r2, k + 1) } else { (c + tau2, k) }
         });
-        if best.as_ref().is_none_or(|(c, _, _)| cost < *c) {
-            best = Some((cost, count, m));
+        if best.as_ref().is_none_or(|(c, ..)| cost < *c) {
+            best = Some((cost, count, r, t));
             let ratio = count as f64 / idx.len() as f64;
             needed = adaptive_iterations(ratio, opts.confidence).min(opts.max_iterations);
         }
     }
-    let Some((_, count, m)) = best else { return all };
+    let Some((_, count, r, t)) = best else { return all };
     if count < MIN_POINTS {
         return all;
     }
-    let inliers_of = |m: &RigidMotion| -> Vec<usize> {
-        idx.iter().copied().filter(|&i| (m.apply(&src[i]) - dst[i]).norm_squared() < tau2).collect()
+    let inliers_of = |r: &Matrix3<f64>, t: &Vector3<f64>| -> Vec<usize> {
+        idx.iter().copied().filter(|&i| (r * src[i].coords + t - dst[i].coords).norm_squared() < tau2).collect()
     };
-    let mut set = inliers_of(&m);
+    let mut set = inliers_of(&r, &t);
     let mut fit = fit_weighted(src, dst, &mask(&set));
     for _ in 0..MAX_REFITS {
-        let next = inliers_of(&fit);
+        let next = inliers_of(&fit.rotation.to_rotation_matrix().into_inner(), &fit.translation);
         if next == set || next.len() < MIN_POINTS {
             break;
         }
@@ -332,7 +328,7 @@ fn fit_weighted(src: &[Point3<f64>], dst: &[Point3<f64>], w: &[f64]) -> RigidMot
     let mut spread: Vec<f64> = scatter.symmetric_eigenvalues().iter().map(|&l| (l.max(0.0) / total).sqrt()).collect();
     spread.sort_by(|a, b| b.total_cmp(a));
     let degenerate = used.len() < MIN_POINTS || spread[0] < MIN_SPREAD || spread[1] < COLLINEAR_RATIO * spread[0];
-    let rotation = if degenerate { UnitQuaternion::identity() } else { kabsch_rotation(&cross) };
+    let rotation = if degenerate { UnitQuaternion::identity() } else { quaternion(&kabsch_rotation(&cross)) };
     let translation = qs - rotation * ps;
     let sq: f64 = used.iter().map(|&i| (rotation * src[i] + translation - dst[i]).norm_squared() * w[i]).sum();
     RigidMotion {
@@ -346,17 +342,36 @@ fn fit_weighted(src: &[Point3<f64>], dst: &[Point3<f64>], w: &[f64]) -> RigidMot
 
 /// The rotation maximising `tr(Rᵀ Hᵀ)` for the cross-covariance `H = Σ p qᵀ`, with the sign of
 /// the weakest singular direction flipped when needed so that `det R = +1`.
-fn kabsch_rotation(cross: &Matrix3<f64>) -> UnitQuaternion<f64> {
+fn kabsch_rotation(cross: &Matrix3<f64>) -> Matrix3<f64> {
     let svd = cross.svd(true, true);
-    let (Some(u), Some(v_t)) = (svd.u, svd.v_t) else { return UnitQuaternion::identity() };
+    let (Some(u), Some(v_t)) = (svd.u, svd.v_t) else { return Matrix3::identity() };
     let v = v_t.transpose();
     let mut d = Matrix3::identity();
     if (v * u.transpose()).determinant() < 0.0 {
         let weakest = svd.singular_values.imin();
         d[(weakest, weakest)] = -1.0;
     }
-    let r = v * d * u.transpose();
-    UnitQuaternion::from_matrix_eps(&r, f64::EPSILON, 100, UnitQuaternion::identity())
+    v * d * u.transpose()
+}
+
+/// The quaternion of an orthonormal matrix (closed form; the SVD keeps it orthonormal to rounding).
+fn quaternion(r: &Matrix3<f64>) -> UnitQuaternion<f64> {
+    UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix_unchecked(*r))
+}
+
+/// The exact rigid motion of a 3-point sample, `None` when the sample is (nearly) collinear.
+fn minimal_fit(src: &[Point3<f64>], dst: &[Point3<f64>], s: [usize; 3]) -> Option<(Matrix3<f64>, Vector3<f64>)> {
+    let [a, b, c] = s.map(|i| src[i].coords);
+    let (u, v) = (b - a, c - a);
+    if u.cross(&v).norm() < COLLINEAR_RATIO * u.norm() * v.norm() || u.norm() < MIN_SPREAD {
+        return None;
+    }
+    let ps = (a + b + c) / 3.0;
+    let qs = s.iter().fold(Vector3::zeros(), |acc, &i| acc + dst[i].coords) / 3.0;
+    let cross =
+        s.iter().fold(Matrix3::zeros(), |acc, &i| acc + (src[i].coords - ps) * (dst[i].coords - qs).transpose());
+    let r = kabsch_rotation(&cross);
+    Some((r, qs - r * ps))
 }
 
 fn canonical(q: UnitQuaternion<f64>) -> UnitQuaternion<f64> {

@@ -103,7 +103,8 @@ fn transfer_lerobot(
     let path = from.join(LEROBOT_WEIGHTS);
     // SAFETY: read-only mapping of a checkpoint nobody is expected to truncate meanwhile.
     let st = unsafe { MmapedSafetensors::new(&path) }.with_context(|| format!("opening {}", path.display()))?;
-    let names: Vec<String> = st.tensors().into_iter().map(|(n, _)| n).collect();
+    let mut names: Vec<String> = st.tensors().into_iter().map(|(n, _)| n).collect();
+    names.sort();
     let prefix = if names.iter().any(|n| n == "model.residual_in_proj.weight") { "model." } else { "" };
     let shape = |module: &str, param: &str| -> anyhow::Result<Vec<usize>> {
         let key = format!("{prefix}{module}.{param}");
