@@ -12,6 +12,7 @@ pub mod geometry;
 pub mod nn;
 pub mod policies;
 pub mod policy;
+pub mod preprocess;
 pub mod sampling;
 
 pub use error::{PolicyError, Result};
