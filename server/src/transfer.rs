@@ -28,6 +28,12 @@ const PI_POINT_INTERFACES: [&str; 3] = ["point_state_proj", "residual_in_proj", 
 const PI_NATIVE_INTERFACES: [&str; 3] = ["state_proj", "action_in_proj", "action_out_proj"];
 /// Mixes `--seed` into per-tensor seeds (the 64-bit golden ratio), so tensors get unrelated streams.
 const SEED_MIX: u64 = 0x9E37_79B9_7F4A_7C15;
+/// Stem of the Hugging Face weights (`model.safetensors` or `model-*-of-*.safetensors` + index).
+const HF_WEIGHTS_STEM: &str = "model";
+/// OpenVLA's point projector inside the model safetensors.
+const OPENVLA_POINT_PREFIX: &str = "point_projector.";
+/// OFT's stage-one component files.
+const OFT_POINT_FILES: [&str; 2] = ["point_projector--", "residual_head--"];
 
 /// Arguments of `a4a-server transfer`.
 #[derive(Args, Debug)]
@@ -77,18 +83,111 @@ pub fn transfer(from: &Path, to: &Path, seed: u64) -> anyhow::Result<Report> {
     let a4a = A4aConfig::from_config(&config, &config_path)?
         .ok_or_else(|| anyhow!("{}: no `{A4A_KEY}` block, so not a stage-one checkpoint", config_path.display()))?;
     let family = a4a_models::policies::detect(from)?;
-    if !matches!(family, Family::Pi0 | Family::Pi05) {
+    if family == Family::Octo {
         bail!("transfer of {family} checkpoints is not implemented yet");
     }
     prepare_output(from, to)?;
-    let report = transfer_lerobot(from, to, &config, &a4a, family, seed)?;
+    let report = match family {
+        Family::Pi0 | Family::Pi05 => {
+            let report = transfer_lerobot(from, to, &config, &a4a, family, seed)?;
+            copy_tree(from, to, &|name| name == "config.json" || name == LEROBOT_WEIGHTS)?;
+            report
+        }
+        _ => {
+            let report = transfer_prismatic(from, to, family)?;
+            copy_tree(from, to, &|name| {
+                name == "config.json"
+                    || is_hf_weights(name)
+                    || (family == Family::OpenVlaOft && OFT_POINT_FILES.iter().any(|p| name.starts_with(p)))
+            })?;
+            report
+        }
+    };
     if let Some(obj) = config.as_object_mut() {
         obj.remove(A4A_KEY);
     }
     let text = serde_json::to_string_pretty(&config)?;
     std::fs::write(to.join("config.json"), text + "\n").with_context(|| format!("writing {}", to.display()))?;
-    copy_tree(from, to, &["config.json", LEROBOT_WEIGHTS])?;
     Ok(report)
+}
+
+fn is_hf_weights(name: &str) -> bool {
+    name.starts_with(HF_WEIGHTS_STEM) && (name.ends_with(".safetensors") || name.ends_with(".safetensors.index.json"))
+}
+
+/// OpenVLA / OpenVLA-OFT: the backbone shards without `point_projector.*` (OpenVLA), the index
+/// rewritten to match; OFT's point projector and residual head files are left behind (OFT's
+/// finetuning script creates and initialises its proprio projector and action head itself).
+fn transfer_prismatic(from: &Path, to: &Path, family: Family) -> anyhow::Result<Report> {
+    let files = a4a_models::checkpoint::safetensors_files(from, HF_WEIGHTS_STEM)?;
+    let mut opened = Vec::with_capacity(files.len());
+    for path in &files {
+        // SAFETY: read-only mapping of a checkpoint nobody is expected to truncate meanwhile.
+        let st = unsafe { MmapedSafetensors::new(path) }.with_context(|| format!("opening {}", path.display()))?;
+        let mut names: Vec<String> = st.tensors().into_iter().map(|(n, _)| n).collect();
+        names.sort();
+        opened.push((path, st, names));
+    }
+    let mut dropped: Vec<String> =
+        opened.iter().flat_map(|(_, _, n)| n.iter().filter(|n| n.starts_with(OPENVLA_POINT_PREFIX)).cloned()).collect();
+    if family == Family::OpenVla && dropped.is_empty() {
+        bail!("{}: no `{OPENVLA_POINT_PREFIX}*` tensors, so not a stage-one OpenVLA", from.display());
+    }
+    if family == Family::OpenVlaOft {
+        let mut names: Vec<String> = std::fs::read_dir(from)?
+            .filter_map(|e| e.ok())
+            .map(|e| e.file_name().to_string_lossy().into_owned())
+            .filter(|n| OFT_POINT_FILES.iter().any(|p| n.starts_with(p)))
+            .collect();
+        names.sort();
+        for prefix in OFT_POINT_FILES {
+            if !names.iter().any(|n| n.starts_with(prefix)) {
+                bail!("{}: no {prefix}* file, so not a stage-one OpenVLA-OFT", from.display());
+            }
+        }
+        dropped.extend(names);
+    }
+
+    let mut copied = 0;
+    let mut kept_files: BTreeMap<String, (Vec<String>, usize)> = BTreeMap::new();
+    for (path, st, names) in &opened {
+        let file_name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+        let out = to.join(&file_name);
+        let kept: Vec<String> = names.iter().filter(|n| !n.starts_with(OPENVLA_POINT_PREFIX)).cloned().collect();
+        let mut bytes = 0;
+        let mut views: BTreeMap<String, TensorView<'_>> = BTreeMap::new();
+        for name in &kept {
+            let view = st.get(name).with_context(|| format!("{}: {name}", path.display()))?;
+            bytes += view.data().len();
+            views.insert(name.clone(), view);
+        }
+        if kept.len() == names.len() {
+            std::fs::copy(path, &out).with_context(|| format!("copying {}", path.display()))?;
+        } else if !kept.is_empty() {
+            let metadata = read_metadata(path)?;
+            safetensors::serialize_to_file(views, metadata, &out)
+                .with_context(|| format!("writing {}", out.display()))?;
+        }
+        copied += kept.len();
+        if !kept.is_empty() {
+            kept_files.insert(file_name, (kept, bytes));
+        }
+    }
+    let index_name = format!("{HF_WEIGHTS_STEM}.safetensors.index.json");
+    if from.join(&index_name).is_file() {
+        let mut index: serde_json::Value = read_json(&from.join(&index_name))?;
+        let weight_map: BTreeMap<String, serde_json::Value> = kept_files
+            .iter()
+            .flat_map(|(file, (names, _))| {
+                names.iter().map(move |n| (n.clone(), serde_json::Value::from(file.clone())))
+            })
+            .collect();
+        let total: usize = kept_files.values().map(|(_, b)| b).sum();
+        index["weight_map"] = serde_json::Value::Object(weight_map.into_iter().collect());
+        index["metadata"]["total_size"] = serde_json::Value::from(total);
+        std::fs::write(to.join(&index_name), serde_json::to_string_pretty(&index)? + "\n")?;
+    }
+    Ok(Report { family, copied, dropped, initialised: Vec::new() })
 }
 
 /// π0 / π0.5: one `model.safetensors`, keys with or without the `model.` prefix.
@@ -214,18 +313,18 @@ fn prepare_output(from: &Path, to: &Path) -> anyhow::Result<()> {
     std::fs::create_dir_all(to).with_context(|| format!("creating {}", to.display()))
 }
 
-/// Copies every file and folder of `from` into `to` except the names in `skip` (top level).
-fn copy_tree(from: &Path, to: &Path, skip: &[&str]) -> anyhow::Result<()> {
+/// Copies every file and folder of `from` into `to` except the top-level names `skip` accepts.
+fn copy_tree(from: &Path, to: &Path, skip: &dyn Fn(&str) -> bool) -> anyhow::Result<()> {
     for entry in std::fs::read_dir(from).with_context(|| format!("reading {}", from.display()))? {
         let entry = entry?;
         let name = entry.file_name();
-        if skip.iter().any(|s| name == *s) {
+        if skip(&name.to_string_lossy()) {
             continue;
         }
         let (src, dst) = (entry.path(), to.join(&name));
         if entry.file_type()?.is_dir() {
             std::fs::create_dir_all(&dst)?;
-            copy_tree(&src, &dst, &[])?;
+            copy_tree(&src, &dst, &|_| false)?;
         } else {
             std::fs::copy(&src, &dst).with_context(|| format!("copying {}", src.display()))?;
         }

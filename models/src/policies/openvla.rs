@@ -11,6 +11,11 @@
 //! proprio token and zeroed action placeholders, and regresses an action chunk from the hidden
 //! states of the placeholders with an MLP-ResNet head. Both un-normalise with
 //! `norm_stats[unnorm_key]` (q01/q99, the mask leaves the gripper as predicted).
+//!
+//! Stage-one (A4A affordance) checkpoints, recognised by the `a4a` block of `config.json`, swap
+//! the robot interfaces for point ones (`docs/model-formats.md`): a point-state token after the
+//! patches, then OpenVLA greedily decodes `N·H·3` residual tokens with the same bins, and OFT
+//! regresses `[H, N·3]` residuals from `H·T` placeholders with its L1 head.
 
 use std::collections::{BTreeMap, HashMap};
 use std::path::{Path, PathBuf};
@@ -19,14 +24,15 @@ use candle_core::{D, DType, Device, Module, Tensor};
 use candle_nn::{LayerNorm, LayerNormConfig, Linear, VarBuilder};
 use serde::Deserialize;
 
+use crate::affordance::{self, A4aConfig, ResidualStats};
 use crate::checkpoint::{self, Weights};
 use crate::error::{PolicyError, Result};
 use crate::nn::llama::{self, AttentionKind, KvCache, Llama, LlamaConfig, SeqLayout};
 use crate::nn::timm_vit::{TimmVit, VitKind};
 use crate::policies::LoadOptions;
 use crate::policy::{
-    ActionChunk, BatchKey, CameraSpec, Event, EventSink, Family, Instruction, Output, Policy, PolicySpec, Prepared,
-    Request, Stage,
+    ActionChunk, BatchKey, CameraSpec, Event, EventSink, Family, Instruction, Output, PointQuery, Policy, PolicySpec,
+    Prepared, Request, Stage,
 };
 use crate::preprocess;
 
@@ -314,16 +320,22 @@ pub struct L1RegressionActionHead {
     layer_norm2: LayerNorm,
     fc2: Linear,
     action_dim: usize,
+    tokens: usize,
 }
 
 impl L1RegressionActionHead {
-    /// Loads the head from a state dict with the `module.` prefix removed; sizes from shapes.
+    /// Loads the head from a state dict with the `module.` prefix removed; sizes from shapes
+    /// (the input is `tokens` hidden states: `action_dim` of them natively, `tokens_per_step`
+    /// for a stage-one residual head).
     pub fn new(llm_dim: usize, vb: VarBuilder) -> candle_core::Result<Self> {
         let vb = vb.pp("model");
         let ln = LayerNormConfig { eps: OFT_HEAD_LN_EPS, ..Default::default() };
         let fc2_w = vb.pp("fc2").get_unchecked("weight")?;
         let (action_dim, hidden) = fc2_w.dims2()?;
-        let input_dim = llm_dim * action_dim;
+        let input_dim = vb.pp("layer_norm1").get_unchecked("weight")?.dim(0)?;
+        if input_dim == 0 || input_dim % llm_dim != 0 {
+            candle_core::bail!("layer_norm1 has {input_dim} inputs, not a multiple of the LLM width {llm_dim}");
+        }
         let vb_b = vb.pp("mlp_resnet_blocks");
         let n_blocks = (0..).take_while(|i| vb_b.pp(i).pp("ffn").pp(0).contains_tensor("weight")).count();
         let blocks = (0..n_blocks)
@@ -342,12 +354,18 @@ impl L1RegressionActionHead {
             layer_norm2: candle_nn::layer_norm(hidden, ln, vb.pp("layer_norm2"))?,
             fc2: Linear::new(fc2_w, Some(vb.pp("fc2").get(action_dim, "bias")?)),
             action_dim,
+            tokens: input_dim / llm_dim,
         })
     }
 
     /// Values per action.
     pub fn action_dim(&self) -> usize {
         self.action_dim
+    }
+
+    /// Hidden states the head reads per action.
+    pub fn tokens(&self) -> usize {
+        self.tokens
     }
 }
 
@@ -422,11 +440,21 @@ struct Oft {
     bounds: Bounds,
 }
 
+/// The point interfaces of a stage-one checkpoint.
+struct StageOne {
+    a4a: A4aConfig,
+    /// `ProprioProjector`-shaped: the point state `[N·(3C+1)]` to one token.
+    point_projector: ProprioProjector,
+    /// OFT: the L1 head over `tokens_per_step` placeholders per step. OpenVLA decodes tokens.
+    residual_head: Option<L1RegressionActionHead>,
+}
+
 /// A loaded OpenVLA or OpenVLA-OFT checkpoint.
 pub struct OpenVla {
     spec: PolicySpec,
     net: Prismatic,
     oft: Option<Oft>,
+    stage_one: Option<StageOne>,
     tokenizer: tokenizers::Tokenizer,
     space_token: u32,
     stats: BTreeMap<String, DatasetStats>,
@@ -447,6 +475,8 @@ struct Job {
     unnorm_key: String,
     /// Normalised state (OFT).
     proprio: Option<Vec<f32>>,
+    /// Stage one: the query and its point state.
+    points: Option<(PointQuery, Vec<f32>)>,
 }
 
 #[derive(Deserialize)]
@@ -488,6 +518,84 @@ fn one_file(dir: &Path, prefix: &str) -> Result<PathBuf> {
     }
 }
 
+/// A stage-one component file: `.pt` (DDP `module.` prefix, as OFT saves) or `.safetensors`.
+fn component(dir: &Path, prefix: &str) -> Result<(PathBuf, std::sync::Arc<Weights>)> {
+    let mut found = find_files(dir, prefix, "_checkpoint.pt")?;
+    found.extend(find_files(dir, prefix, "_checkpoint.safetensors")?);
+    match found.as_slice() {
+        [one] if one.extension().is_some_and(|e| e == "pt") => Ok((one.clone(), read_pt(one)?)),
+        [one] => Ok((one.clone(), Weights::open(std::slice::from_ref(one))?)),
+        [] => Err(PolicyError::checkpoint(dir, format!("no {prefix}*_checkpoint.pt or .safetensors"))),
+        many => Err(PolicyError::checkpoint(dir, format!("several {prefix}* files ({}); keep one", many.len()))),
+    }
+}
+
+/// The point interfaces of a stage-one directory: the point projector (OpenVLA: in the model
+/// safetensors; OFT: its own file) and, for OFT, the residual head.
+fn load_point_interfaces(
+    dir: &Path,
+    a4a: &A4aConfig,
+    oft: bool,
+    hidden: usize,
+    weights: &std::sync::Arc<Weights>,
+    model_file: &Path,
+    device: &Device,
+) -> Result<StageOne> {
+    let config_path = dir.join("config.json");
+    let block_err = |reason: String| PolicyError::checkpoint(&config_path, format!("`a4a` block: {reason}"));
+    let (point_projector, residual_head, origin) = if oft {
+        for prefix in ["action_head--", "proprio_projector--"] {
+            if let Some(f) = find_files(dir, prefix, "")?.first() {
+                return Err(PolicyError::checkpoint(f, "a stage-one checkpoint must not contain stage-two heads"));
+            }
+        }
+        let tokens =
+            a4a.tokens_per_step.ok_or_else(|| block_err("tokens_per_step is required for OpenVLA-OFT".into()))?;
+        let (pp_path, pp) = component(dir, "point_projector--")?;
+        let point_projector =
+            ProprioProjector::new(hidden, pp.var_builder(DType::F32, device)).map_err(at(&pp_path))?;
+        let (head_path, hw) = component(dir, "residual_head--")?;
+        let head = L1RegressionActionHead::new(hidden, hw.var_builder(DType::F32, device)).map_err(at(&head_path))?;
+        if head.action_dim() != a4a.residual_dim() || head.tokens() != tokens {
+            return Err(PolicyError::checkpoint(
+                &head_path,
+                format!(
+                    "residual head maps {} tokens to {} values, the `a4a` block needs {tokens} to {} (N·3)",
+                    head.tokens(),
+                    head.action_dim(),
+                    a4a.residual_dim()
+                ),
+            ));
+        }
+        (point_projector, Some(head), pp_path)
+    } else {
+        if let Some(f) = find_files(dir, "point_projector--", "")?.first() {
+            return Err(PolicyError::checkpoint(f, "an OpenVLA-OFT stage-one component, but no residual_head--* file"));
+        }
+        if !matches!(a4a.residual_stats, ResidualStats::Bounds { .. }) {
+            return Err(block_err(
+                "OpenVLA decodes residual tokens over [-1, 1]: residual_stats must be bounds".into(),
+            ));
+        }
+        if a4a.tokens_per_step.is_some() {
+            return Err(block_err("tokens_per_step is for OpenVLA-OFT only".into()));
+        }
+        let vb = weights.var_builder(DType::F32, device).pp("point_projector");
+        (ProprioProjector::new(hidden, vb).map_err(at(model_file))?, None, model_file.to_path_buf())
+    };
+    if point_projector.proprio_dim() != a4a.point_state_len() {
+        return Err(PolicyError::checkpoint(
+            &origin,
+            format!(
+                "point projector takes {} values, the `a4a` block gives N·(3C+1) = {}",
+                point_projector.proprio_dim(),
+                a4a.point_state_len()
+            ),
+        ));
+    }
+    Ok(StageOne { a4a: a4a.clone(), point_projector, residual_head })
+}
+
 /// The tensors of a PyTorch `.pt` state dict, DDP `module.` prefix removed.
 fn read_pt(path: &Path) -> Result<std::sync::Arc<Weights>> {
     let tensors = candle_core::pickle::read_all_with_key(path, None)
@@ -518,13 +626,15 @@ pub fn load(dir: &Path, opts: &LoadOptions, oft: bool) -> Result<OpenVla> {
     }
     let config_path = dir.join("config.json");
     let mut cfg: PrismaticConfig = checkpoint::read_json(&config_path)?;
+    let a4a = A4aConfig::read(&config_path)?;
     // Like `get_vla` / `_load_dataset_stats`: a local dataset_statistics.json replaces norm_stats.
     let stats_path = dir.join("dataset_statistics.json");
     if stats_path.is_file() {
         cfg.norm_stats = checkpoint::read_json(&stats_path)?;
     }
     let stats_origin = if stats_path.is_file() { stats_path.clone() } else { config_path.clone() };
-    if cfg.norm_stats.is_empty() {
+    // A stage-one OpenVLA uses no dataset statistics (they describe the stage-two robot).
+    if cfg.norm_stats.is_empty() && (a4a.is_none() || oft) {
         return Err(PolicyError::checkpoint(&stats_origin, "no dataset statistics (norm_stats)"));
     }
     for (name, st) in &cfg.norm_stats {
@@ -585,6 +695,66 @@ pub fn load(dir: &Path, opts: &LoadOptions, oft: bool) -> Result<OpenVla> {
     let action_tokenizer = ActionTokenizer::new(cfg.n_action_bins, vocab - cfg.pad_to_multiple_of);
 
     let hidden = net.llm().dims().hidden_size;
+    if let Some(a4a) = a4a {
+        let stage_one = load_point_interfaces(dir, &a4a, oft, hidden, &weights, &files[0], &device)?;
+        let cameras = if oft {
+            // OFT records its platform nowhere but in the sizes of the robot's statistics.
+            let platform = cfg
+                .norm_stats
+                .values()
+                .map(|st| oft_platform(st.action.dim(), st.proprio.as_ref().map_or(0, Stats::dim)))
+                .next()
+                .flatten()
+                .ok_or_else(|| {
+                    PolicyError::checkpoint(
+                        &stats_origin,
+                        "no known OFT platform matches the action/proprio statistics (they give the cameras)",
+                    )
+                })?;
+            platform.cameras.to_vec()
+        } else {
+            vec![PRIMARY_CAMERA]
+        };
+        let center_crop = cfg.center_crop.unwrap_or_else(|| {
+            oft || (!cfg.norm_stats.is_empty() && cfg.norm_stats.keys().all(|k| k.contains("libero")))
+        });
+        let spec = PolicySpec {
+            family: if oft { Family::OpenVlaOft } else { Family::OpenVla },
+            stage: Stage::Affordance,
+            cameras: cameras
+                .iter()
+                .map(|c| CameraSpec { name: c.to_string(), height: image_size, width: image_size, required: true })
+                .collect(),
+            state_dim: None,
+            action_dim: 0,
+            action_names: Vec::new(),
+            chunk_size: 0,
+            history_frames: 0,
+            num_steps: None,
+            noise_shape: None,
+            affordance: Some(a4a.spec()),
+            needs_instruction: true,
+            normalized: true,
+            unnorm_keys: Vec::new(),
+            default_unnorm_key: None,
+            dtype: "f32".into(),
+        };
+        return Ok(OpenVla {
+            spec,
+            net,
+            oft: None,
+            stage_one: Some(stage_one),
+            tokenizer,
+            space_token,
+            stats: cfg.norm_stats,
+            action_tokenizer,
+            means,
+            stds,
+            image_size,
+            center_crop,
+            device,
+        });
+    }
     let oft = if oft {
         let head_path = one_file(dir, "action_head--")?;
         let head = L1RegressionActionHead::new(hidden, read_pt(&head_path)?.var_builder(DType::F32, &device))
@@ -592,6 +762,12 @@ pub fn load(dir: &Path, opts: &LoadOptions, oft: bool) -> Result<OpenVla> {
         let proprio_path = one_file(dir, "proprio_projector--")?;
         let proprio = ProprioProjector::new(hidden, read_pt(&proprio_path)?.var_builder(DType::F32, &device))
             .map_err(at(&proprio_path))?;
+        if head.tokens() != head.action_dim() {
+            return Err(PolicyError::checkpoint(
+                &head_path,
+                format!("action head reads {} tokens per action of {} values", head.tokens(), head.action_dim()),
+            ));
+        }
         Some((head, proprio, head_path))
     } else {
         None
@@ -669,6 +845,7 @@ pub fn load(dir: &Path, opts: &LoadOptions, oft: bool) -> Result<OpenVla> {
         spec,
         net,
         oft,
+        stage_one: None,
         tokenizer,
         space_token,
         stats: cfg.norm_stats,
@@ -761,7 +938,12 @@ impl OpenVla {
     }
 
     /// The multimodal sequences of a batch, left-padded to one length: `[B, S, H]` and the padding.
-    fn sequences(&self, jobs: &[&Job], vision: &Tensor, oft: Option<&Oft>) -> Result<(Tensor, Vec<usize>, Vec<usize>)> {
+    fn sequences(
+        &self,
+        jobs: &[&Job],
+        vision: &Tensor,
+        placeholders: Option<usize>,
+    ) -> Result<(Tensor, Vec<usize>, Vec<usize>)> {
         let llm = self.net.llm();
         let hidden = llm.dims().hidden_size;
         let mut seqs = Vec::with_capacity(jobs.len());
@@ -770,9 +952,8 @@ impl OpenVla {
             let text = llm.embed(&ids)?.squeeze(0)?;
             let mut parts = vec![text.narrow(0, 0, 1)?, vision.get(i)?];
             parts.push(text.narrow(0, 1, job.ids.len() - 1)?);
-            if let Some(oft) = oft {
+            if let Some(n_actions) = placeholders {
                 // The action placeholders: their embeddings are zeroed, so their ids never matter.
-                let n_actions = oft.chunk * oft.action_head.action_dim();
                 parts.push(Tensor::zeros((n_actions, hidden), DType::F32, &self.device)?);
                 let stop = Tensor::new(&[OFT_STOP_TOKEN], &self.device)?.unsqueeze(0)?;
                 parts.push(llm.embed(&stop)?.squeeze(0)?);
@@ -792,19 +973,40 @@ impl OpenVla {
         Ok((Tensor::stack(&padded, 0)?, pad, lens))
     }
 
-    fn forward_openvla(&self, jobs: &[&Job], vision: &Tensor, events: &mut dyn EventSink) -> Result<Vec<Output>> {
+    /// Greedy decoding of `n` tokens after the left-padded sequences `xs`, through the KV cache;
+    /// `step(i, ids)` sees the `i`-th token of every sequence as soon as it exists.
+    fn greedy(
+        &self,
+        xs: &Tensor,
+        pad: Vec<usize>,
+        n: usize,
+        mut step: impl FnMut(usize, &[u32]) -> Result<()>,
+    ) -> Result<()> {
         let llm = self.net.llm();
-        let (xs, pad, _) = self.sequences(jobs, vision, None)?;
-        let (b_sz, seq_len, _) = xs.dims3()?;
-        let n_dims = self.job_stats(&jobs[0].unnorm_key)?.action.dim();
-        let mut cache = KvCache::new(llm.dims().num_layers, seq_len + n_dims);
+        let (_, seq_len, _) = xs.dims3()?;
+        let mut cache = KvCache::new(llm.dims().num_layers, seq_len + n);
         let mut layout = SeqLayout { pad_left: pad, offset: 0, kind: AttentionKind::Causal };
-        let mut hidden = llm.forward(&xs, &layout, Some(&mut cache))?;
-        let mut tokens: Vec<Vec<u32>> = vec![Vec::with_capacity(n_dims); b_sz];
-        let mut normalized: Vec<Vec<f32>> = vec![Vec::with_capacity(n_dims); b_sz];
-        for dim in 0..n_dims {
+        let mut hidden = llm.forward(xs, &layout, Some(&mut cache))?;
+        for i in 0..n {
             let logits = llm.logits(&llama::last_position(&hidden)?)?;
             let next = llama::argmax_rows(&logits)?;
+            step(i, &next)?;
+            if i + 1 < n {
+                layout.offset = cache.len();
+                let ids = Tensor::new(next.as_slice(), &self.device)?.unsqueeze(1)?;
+                hidden = llm.forward(&llm.embed(&ids)?, &layout, Some(&mut cache))?;
+            }
+        }
+        Ok(())
+    }
+
+    fn forward_openvla(&self, jobs: &[&Job], vision: &Tensor, events: &mut dyn EventSink) -> Result<Vec<Output>> {
+        let (xs, pad, _) = self.sequences(jobs, vision, None)?;
+        let b_sz = jobs.len();
+        let n_dims = self.job_stats(&jobs[0].unnorm_key)?.action.dim();
+        let mut tokens: Vec<Vec<u32>> = vec![Vec::with_capacity(n_dims); b_sz];
+        let mut normalized: Vec<Vec<f32>> = vec![Vec::with_capacity(n_dims); b_sz];
+        self.greedy(&xs, pad, n_dims, |dim, next| {
             for (item, &tok) in next.iter().enumerate() {
                 let a = self.action_tokenizer.decode(tok);
                 tokens[item].push(tok);
@@ -813,12 +1015,8 @@ impl OpenVla {
                 let value = st.unnormalize(&normalized[item], Bounds::Q99, 0.0)[dim];
                 events.emit(Event::Token { item, step: 0, dim, token: i64::from(tok), value });
             }
-            if dim + 1 < n_dims {
-                layout.offset = cache.len();
-                let ids = Tensor::new(next.as_slice(), &self.device)?.unsqueeze(1)?;
-                hidden = llm.forward(&llm.embed(&ids)?, &layout, Some(&mut cache))?;
-            }
-        }
+            Ok(())
+        })?;
         let mut outputs = Vec::with_capacity(b_sz);
         for (item, job) in jobs.iter().enumerate() {
             let values = self.job_stats(&job.unnorm_key)?.action.unnormalize(&normalized[item], Bounds::Q99, 0.0);
@@ -847,7 +1045,7 @@ impl OpenVla {
         let ptok = oft.proprio_projector.forward(&Tensor::from_vec(proprio, (b_sz, p_dim), &self.device)?)?;
         let vision = Tensor::cat(&[vision.clone(), ptok.unsqueeze(1)?], 1)?;
         let num_patches = vision.dim(1)?;
-        let (xs, pad, _) = self.sequences(jobs, &vision, Some(oft))?;
+        let (xs, pad, _) = self.sequences(jobs, &vision, Some(oft.chunk * oft.action_head.action_dim()))?;
         let layout = SeqLayout { pad_left: pad.clone(), offset: 0, kind: AttentionKind::Bidirectional };
         let hidden = llm.forward(&xs, &layout, None)?;
         let a_dim = oft.action_head.action_dim();
@@ -878,6 +1076,71 @@ impl OpenVla {
     }
 }
 
+impl OpenVla {
+    /// Stage one: the point-state token after the patches, then OpenVLA's greedy residual tokens
+    /// (step-major, `h·N·3` of them for the requested horizon `h`) or OFT's single bidirectional
+    /// pass over `H·T` placeholders and the residual head. Token models emit a
+    /// [`Event::Token`] per residual (`step` = predicted step, `dim` = `n·3 + k`, `value` in metres).
+    fn forward_affordance(
+        &self,
+        s1: &StageOne,
+        jobs: &[&Job],
+        vision: &Tensor,
+        events: &mut dyn EventSink,
+    ) -> Result<Vec<Output>> {
+        let llm = self.net.llm();
+        let b_sz = jobs.len();
+        let points: Vec<&(PointQuery, Vec<f32>)> = jobs
+            .iter()
+            .map(|j| j.points.as_ref().ok_or_else(|| PolicyError::Internal("a prepared job has no points".into())))
+            .collect::<Result<_>>()?;
+        let dim = s1.point_projector.proprio_dim();
+        let states: Vec<f32> = points.iter().flat_map(|(_, s)| s.iter().copied()).collect();
+        let ptok = s1.point_projector.forward(&Tensor::from_vec(states, (b_sz, dim), &self.device)?)?;
+        let vision = Tensor::cat(&[vision.clone(), ptok.unsqueeze(1)?], 1)?;
+        let stride = s1.a4a.residual_dim();
+        let stats = &s1.a4a.residual_stats;
+        let residuals: Vec<Vec<f32>> = match &s1.residual_head {
+            Some(head) => {
+                let (horizon, tokens, hidden_size) = (s1.a4a.horizon, head.tokens(), llm.dims().hidden_size);
+                let n_ph = horizon * tokens;
+                let num_patches = vision.dim(1)?;
+                let (xs, pad, _) = self.sequences(jobs, &vision, Some(n_ph))?;
+                let layout = SeqLayout { pad_left: pad.clone(), offset: 0, kind: AttentionKind::Bidirectional };
+                let hidden = llm.forward(&xs, &layout, None)?;
+                let slices = jobs
+                    .iter()
+                    .enumerate()
+                    .map(|(i, job)| hidden.get(i)?.narrow(0, pad[i] + num_patches + job.ids.len() - 1, n_ph))
+                    .collect::<candle_core::Result<Vec<_>>>()?;
+                let x = Tensor::stack(&slices, 0)?.reshape((b_sz, horizon, tokens * hidden_size))?;
+                head.forward(&x)?.flatten_from(1)?.to_vec2()?
+            }
+            None => {
+                let n = points[0].0.horizon * stride;
+                let (xs, pad, _) = self.sequences(jobs, &vision, None)?;
+                let mut out: Vec<Vec<f32>> = vec![Vec::with_capacity(n); b_sz];
+                self.greedy(&xs, pad, n, |i, next| {
+                    let (step, d) = (i / stride, i % stride);
+                    for (item, &tok) in next.iter().enumerate() {
+                        let x = self.action_tokenizer.decode(tok);
+                        out[item].push(x);
+                        let value = stats.denormalize(step, d % 3, x);
+                        events.emit(Event::Token { item, step, dim: d, token: i64::from(tok), value });
+                    }
+                    Ok(())
+                })?;
+                out
+            }
+        };
+        points
+            .iter()
+            .zip(&residuals)
+            .map(|((query, _), r)| Ok(Output::Tracks(affordance::decode_tracks(query, r, stats)?)))
+            .collect()
+    }
+}
+
 impl Policy for OpenVla {
     fn spec(&self) -> &PolicySpec {
         &self.spec
@@ -885,6 +1148,23 @@ impl Policy for OpenVla {
 
     fn prepare(&self, request: &Request) -> Result<Prepared> {
         self.spec.validate(request)?;
+        if let Some(s1) = &self.stage_one {
+            let obs = &request.observation;
+            let mut pixels = Vec::with_capacity(self.spec.cameras.len() * 6 * self.image_size * self.image_size);
+            for cam in &self.spec.cameras {
+                let img = obs.image(&cam.name).ok_or_else(|| {
+                    PolicyError::invalid(format!("observation.images[\"{}\"]", cam.name), "required camera is missing")
+                })?;
+                self.pixel_values(img, &mut pixels);
+            }
+            let ids = self.prompt_ids(&obs.instruction)?;
+            let query = request.points.clone().ok_or_else(|| PolicyError::invalid("query", "missing"))?;
+            let state = affordance::encode_point_state(&query, &s1.a4a.point_stats);
+            // Token decoding stops at the requested horizon; the regression head always runs all H.
+            let key = if s1.residual_head.is_none() { query.horizon as u64 } else { 0 };
+            let job = Job { pixels, ids, unnorm_key: String::new(), proprio: None, points: Some((query, state)) };
+            return Ok(Prepared::new(BatchKey(vec![key]), job));
+        }
         let unnorm_key = match request.unnorm_key.clone().or_else(|| self.spec.default_unnorm_key.clone()) {
             Some(k) => k,
             None => {
@@ -916,7 +1196,7 @@ impl Policy for OpenVla {
         };
         // Prompts of any length share a batch (left padding); only the decoded length must agree.
         let key = BatchKey(vec![stats.action.dim() as u64]);
-        Ok(Prepared::new(key, Job { pixels, ids, unnorm_key, proprio }))
+        Ok(Prepared::new(key, Job { pixels, ids, unnorm_key, proprio, points: None }))
     }
 
     fn forward(&self, batch: &[&Prepared], events: &mut dyn EventSink) -> Result<Vec<Output>> {
@@ -932,9 +1212,10 @@ impl Policy for OpenVla {
         let (_, n, h) = patches.dims3()?;
         // Several images: patch-dim concatenation in camera order.
         let vision = patches.reshape((jobs.len(), n_cams * n, h))?;
-        match &self.oft {
-            None => self.forward_openvla(&jobs, &vision, events),
-            Some(oft) => self.forward_oft(oft, &jobs, &vision, events),
+        match (&self.stage_one, &self.oft) {
+            (Some(s1), _) => self.forward_affordance(s1, &jobs, &vision, events),
+            (None, None) => self.forward_openvla(&jobs, &vision, events),
+            (None, Some(oft)) => self.forward_oft(oft, &jobs, &vision, events),
         }
     }
 }

@@ -1,0 +1,111 @@
+//! `a4a-server transfer` on the stage-one fixtures: the stage-two directory it writes loads in
+//! a4a as a native stage-two model and runs, matching the reference's outputs on the same
+//! directory (recorded by `tests/parity/affordance/run.sh`, which also loads it in the reference).
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+use a4a_models::{Family, Image, Instruction, LoadOptions, Observation, Output, Request, Stage};
+use anyhow::{Context, Result, bail, ensure};
+use candle_core::Device;
+use serde_json::Value;
+
+/// Actions must match the reference this closely (float32 on both sides).
+const TOL: f32 = 1e-4;
+
+fn fixture(name: &str) -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../fixtures/affordance").join(name)
+}
+
+fn transfer(name: &str, tag: &str) -> Result<PathBuf> {
+    let out = std::env::temp_dir().join(format!("a4a-transfer-it-{}-{tag}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&out);
+    let status = Command::new(env!("CARGO_BIN_EXE_a4a-server"))
+        .args(["transfer", "--from"])
+        .arg(fixture(name))
+        .arg("--to")
+        .arg(&out)
+        .env("RUST_LOG", "warn")
+        .status()?;
+    ensure!(status.success(), "transfer failed: {status}");
+    Ok(out)
+}
+
+fn image(name: &str, fixture_dir: &Path) -> Result<Image> {
+    let tensors = candle_core::safetensors::load(fixture_dir.join("fixture.safetensors"), &Device::Cpu)?;
+    let t = tensors.get(name).with_context(|| format!("no image {name}"))?;
+    let (h, w, _) = t.dims3()?;
+    Ok(Image::rgb8(h, w, t.flatten_all()?.to_vec1::<u8>()?)?)
+}
+
+/// Runs the recorded stage-two case of `name` on the transferred directory `out`.
+fn check_stage_two(name: &str, out: &Path) -> Result<()> {
+    let cases: Value = serde_json::from_str(&std::fs::read_to_string(fixture(name).join("cases.json"))?)?;
+    let case = &cases["stage2"];
+    let policy = a4a_models::load(out, &LoadOptions::default())?;
+    let spec = policy.spec();
+    assert_eq!((spec.family, spec.stage), (Family::OpenVla, Stage::Action));
+    assert!(spec.affordance.is_none());
+    let req = Request {
+        observation: Observation {
+            images: vec![("image".into(), image(case["image"].as_str().context("image")?, &fixture(name))?)],
+            instruction: Instruction::Text(case["instruction"].as_str().context("instruction")?.into()),
+            ..Default::default()
+        },
+        unnorm_key: case["unnorm_key"].as_str().map(str::to_string),
+        ..Default::default()
+    };
+    let prepared = policy.prepare(&req)?;
+    let out = Device::Cpu.with_context(|| policy.forward(&[&prepared], &mut a4a_models::NoEvents))?;
+    let Some(Output::Actions(a)) = out.first() else { bail!("expected an action chunk, got {out:?}") };
+    let want_tokens: Vec<i64> =
+        case["action_tokens"].as_array().context("tokens")?.iter().filter_map(Value::as_i64).collect();
+    assert_eq!(a.tokens.as_deref(), Some(want_tokens.as_slice()), "{name}: stage-two action tokens");
+    let want: Vec<f32> =
+        case["action"].as_array().context("action")?.iter().filter_map(Value::as_f64).map(|v| v as f32).collect();
+    let d = a.values.iter().zip(&want).map(|(x, y)| (x - y).abs()).fold(0.0, f32::max);
+    assert!(d < TOL, "{name}: stage-two actions differ by {d}");
+    Ok(())
+}
+
+#[test]
+fn transferred_openvla_serves_as_stage_two() -> Result<()> {
+    let out = transfer("openvla_stage1", "openvla")?;
+    let config: Value = serde_json::from_str(&std::fs::read_to_string(out.join("config.json"))?)?;
+    assert!(config.get("a4a").is_none());
+    check_stage_two("openvla_stage1", &out)?;
+    std::fs::remove_dir_all(&out).ok();
+    Ok(())
+}
+
+#[test]
+fn transferred_oft_is_the_backbone_without_point_interfaces() -> Result<()> {
+    let out = transfer("oft_stage1", "oft")?;
+    let mut names: Vec<String> =
+        std::fs::read_dir(&out)?.filter_map(|e| e.ok()).map(|e| e.file_name().to_string_lossy().into_owned()).collect();
+    names.sort();
+    assert!(!names.iter().any(|n| n.starts_with("point_projector--") || n.starts_with("residual_head--")), "{names:?}");
+    assert!(names.contains(&"dataset_statistics.json".to_string()) && names.contains(&"tokenizer.json".to_string()));
+    // OFT's finetuning adds the proprio projector and action head; until then it is an OpenVLA.
+    check_stage_two("oft_stage1", &out)?;
+    std::fs::remove_dir_all(&out).ok();
+    Ok(())
+}
+
+#[test]
+fn transfer_refuses_stage_two_directories() -> Result<()> {
+    let out = std::env::temp_dir().join(format!("a4a-transfer-it-{}-refuse", std::process::id()));
+    let _ = std::fs::remove_dir_all(&out);
+    let from = Path::new(env!("CARGO_MANIFEST_DIR")).join("../fixtures/openvla/openvla_tiny");
+    let output = Command::new(env!("CARGO_BIN_EXE_a4a-server"))
+        .args(["transfer", "--from"])
+        .arg(&from)
+        .arg("--to")
+        .arg(&out)
+        .output()?;
+    assert!(!output.status.success());
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    assert!(stderr.contains("no `a4a` block"), "{stderr}");
+    assert!(!out.exists(), "nothing is written for a refused transfer");
+    Ok(())
+}
