@@ -30,9 +30,9 @@ struct Fixture {
 }
 
 fn fixture(name: &str) -> Result<Fixture> {
-    let d = dir(name);
-    let cases = serde_json::from_str(&std::fs::read_to_string(d.join("cases.json"))?)?;
-    let tensors = candle_core::safetensors::load(d.join("fixture.safetensors"), &Device::Cpu)?;
+    let d = dir("cases");
+    let cases = serde_json::from_str(&std::fs::read_to_string(d.join(format!("{name}.json")))?)?;
+    let tensors = candle_core::safetensors::load(d.join(format!("{name}.safetensors")), &Device::Cpu)?;
     Ok(Fixture { cases, tensors })
 }
 

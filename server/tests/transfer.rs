@@ -1,10 +1,12 @@
 //! `a4a-server transfer` on the stage-one fixtures: the stage-two directory it writes loads in
 //! a4a as a native stage-two model and runs, matching the reference's outputs on the same
-//! directory (recorded by `tests/parity/affordance/run.sh`, which also loads it in the reference).
+//! directory (recorded by `tests/parity/affordance/run.sh`, which also loads it in the reference:
+//! lerobot's `from_pretrained`, the OpenVLA reference networks). Also `predict` on stage one.
 
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
+use a4a_models::batch_io::{self, BatchOptions};
 use a4a_models::{Family, Image, Instruction, LoadOptions, Observation, Output, Request, Stage};
 use anyhow::{Context, Result, bail, ensure};
 use candle_core::Device;
@@ -31,8 +33,8 @@ fn transfer(name: &str, tag: &str) -> Result<PathBuf> {
     Ok(out)
 }
 
-fn image(name: &str, fixture_dir: &Path) -> Result<Image> {
-    let tensors = candle_core::safetensors::load(fixture_dir.join("fixture.safetensors"), &Device::Cpu)?;
+fn image(name: &str, case: &str) -> Result<Image> {
+    let tensors = candle_core::safetensors::load(fixture("cases").join(format!("{case}.safetensors")), &Device::Cpu)?;
     let t = tensors.get(name).with_context(|| format!("no image {name}"))?;
     let (h, w, _) = t.dims3()?;
     Ok(Image::rgb8(h, w, t.flatten_all()?.to_vec1::<u8>()?)?)
@@ -40,7 +42,7 @@ fn image(name: &str, fixture_dir: &Path) -> Result<Image> {
 
 /// Runs the recorded stage-two case of `name` on the transferred directory `out`.
 fn check_stage_two(name: &str, out: &Path) -> Result<()> {
-    let cases: Value = serde_json::from_str(&std::fs::read_to_string(fixture(name).join("cases.json"))?)?;
+    let cases: Value = serde_json::from_str(&std::fs::read_to_string(fixture("cases").join(format!("{name}.json")))?)?;
     let case = &cases["stage2"];
     let policy = a4a_models::load(out, &LoadOptions::default())?;
     let spec = policy.spec();
@@ -48,7 +50,7 @@ fn check_stage_two(name: &str, out: &Path) -> Result<()> {
     assert!(spec.affordance.is_none());
     let req = Request {
         observation: Observation {
-            images: vec![("image".into(), image(case["image"].as_str().context("image")?, &fixture(name))?)],
+            images: vec![("image".into(), image(case["image"].as_str().context("image")?, name)?)],
             instruction: Instruction::Text(case["instruction"].as_str().context("instruction")?.into()),
             ..Default::default()
         },
@@ -89,6 +91,78 @@ fn transferred_oft_is_the_backbone_without_point_interfaces() -> Result<()> {
     // OFT's finetuning adds the proprio projector and action head; until then it is an OpenVLA.
     check_stage_two("oft_stage1", &out)?;
     std::fs::remove_dir_all(&out).ok();
+    Ok(())
+}
+
+/// π0 / π0.5: lerobot's pipeline on the transferred directory (fresh interfaces from seed 0).
+fn check_lerobot(variant: &str, family: Family) -> Result<()> {
+    let name = format!("{variant}_stage1");
+    let out = transfer(&name, variant)?;
+    let policy = a4a_models::load(&out, &LoadOptions::default())?;
+    assert_eq!((policy.spec().family, policy.spec().stage), (family, Stage::Action));
+    let cases = fixture("cases");
+    let requests = batch_io::read_requests(
+        &cases.join(format!("{name}.stage2.in.safetensors")),
+        policy.as_ref(),
+        &BatchOptions::default(),
+    )?;
+    let outputs = Device::Cpu.with_context(|| batch_io::run_requests(policy.as_ref(), &requests))?;
+    let expected =
+        candle_core::safetensors::load(cases.join(format!("{name}.stage2.expected.safetensors")), &Device::Cpu)?;
+    let want: Vec<f32> = expected.get("action").context("action")?.flatten_all()?.to_vec1()?;
+    let got: Vec<f32> = outputs
+        .iter()
+        .map(|o| match o {
+            Output::Actions(a) => Ok(a.values.clone()),
+            other => bail!("expected actions, got {other:?}"),
+        })
+        .collect::<Result<Vec<_>>>()?
+        .concat();
+    assert_eq!(got.len(), want.len());
+    let d = got.iter().zip(&want).map(|(x, y)| (x - y).abs()).fold(0.0, f32::max);
+    assert!(d < TOL, "{name}: stage-two actions differ from lerobot's by {d}");
+    std::fs::remove_dir_all(&out).ok();
+    Ok(())
+}
+
+#[test]
+fn transferred_pi0_serves_as_stage_two() -> Result<()> {
+    check_lerobot("pi0", Family::Pi0)
+}
+
+#[test]
+fn transferred_pi05_serves_as_stage_two() -> Result<()> {
+    check_lerobot("pi05", Family::Pi05)
+}
+
+/// The offline runner on a stage-one case writes the reference's tracks.
+#[test]
+fn predict_writes_tracks_for_stage_one() -> Result<()> {
+    let out = std::env::temp_dir().join(format!("a4a-predict-it-{}.safetensors", std::process::id()));
+    let cases = fixture("cases");
+    let status = Command::new(env!("CARGO_BIN_EXE_a4a-server"))
+        .args(["predict", "--model"])
+        .arg(fixture("pi0_stage1"))
+        .arg("--inputs")
+        .arg(cases.join("pi0_stage1.in.safetensors"))
+        .arg("--out")
+        .arg(&out)
+        .env("RUST_LOG", "warn")
+        .status()?;
+    ensure!(status.success(), "predict failed: {status}");
+    let got = candle_core::safetensors::load(&out, &Device::Cpu)?;
+    let want = candle_core::safetensors::load(cases.join("pi0_stage1.expected.safetensors"), &Device::Cpu)?;
+    for key in ["tracks", "tracks_valid"] {
+        let (g, w) = (got.get(key).context("output")?, want.get(key).context("expected")?);
+        assert_eq!(g.dims(), w.dims(), "{key}");
+        let d = (g.to_dtype(candle_core::DType::F32)? - w.to_dtype(candle_core::DType::F32)?)?
+            .abs()?
+            .flatten_all()?
+            .max(0)?
+            .to_scalar::<f32>()?;
+        assert!(d < TOL, "{key} differs by {d}");
+    }
+    std::fs::remove_file(&out).ok();
     Ok(())
 }
 

@@ -11,6 +11,11 @@
 //! `model.safetensors` (or shards with an index), the processor files read by
 //! [`super::lerobot`], and optionally a `tokenizer.json` (PaliGemma's). Sizes are read from
 //! tensor shapes; head counts follow from the fixed head sizes (SigLIP 72, Gemma 256).
+//!
+//! A stage-one (A4A affordance) directory is the same plus an `a4a` block in `config.json`: the
+//! network keeps every shared module and swaps the robot interfaces for point ones
+//! ([`Interfaces::points`], `docs/model-formats.md`), flow-matching `[H, N·3]` normalised
+//! residuals that [`crate::affordance::decode_tracks`] turns into point tracks.
 
 use std::collections::HashSet;
 use std::path::{Path, PathBuf};
@@ -21,14 +26,15 @@ use candle_nn::{Linear, VarBuilder, linear};
 use serde::{Deserialize, Deserializer};
 
 use super::lerobot::{Normalizer, POSTPROCESSOR_FILE, PREPROCESSOR_FILE, Pipeline};
+use crate::affordance::{self, A4aConfig};
 use crate::checkpoint::{Weights, read_json, safetensors_files};
 use crate::error::{PolicyError, Result};
 use crate::nn::attention::{additive_mask, block_mask};
 use crate::nn::gemma::{self, Gemma, LayerKv};
 use crate::nn::siglip::{VisionConfig, VisionTransformer};
 use crate::policy::{
-    ActionChunk, BatchKey, CameraSpec, Event, EventSink, Family, Instruction, Output, Policy, PolicySpec, Prepared,
-    Request, Stage,
+    ActionChunk, BatchKey, CameraSpec, Event, EventSink, Family, Instruction, Output, PointQuery, Policy, PolicySpec,
+    Prepared, Request, Stage,
 };
 use crate::preprocess;
 
@@ -277,6 +283,52 @@ fn gemma_config(shapes: &Shapes, vb: &VarBuilder, adarms_cond_dim: Option<usize>
     })
 }
 
+/// The interface modules around the shared network: the robot's (stage two) or the point ones
+/// of a stage-one checkpoint. Everything else (SigLIP, both Gemmas, the time MLPs) is shared.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Interfaces {
+    state_proj: &'static str,
+    in_proj: &'static str,
+    out_proj: &'static str,
+    /// Inputs of the state projector (π0) or of the point-state projector (both variants).
+    pub state_dim: usize,
+    /// Values per suffix token, the flow-matching width.
+    pub action_dim: usize,
+    /// Flow-matching tokens per sample (actions, or predicted steps).
+    pub chunk: usize,
+    /// Stage one of π0.5: the point state enters the prefix as one more token.
+    pub point_token: bool,
+}
+
+impl Interfaces {
+    /// `state_proj`, `action_in_proj`, `action_out_proj` with the config's padded widths.
+    pub fn native(cfg: &Config) -> Self {
+        Interfaces {
+            state_proj: "state_proj",
+            in_proj: "action_in_proj",
+            out_proj: "action_out_proj",
+            state_dim: cfg.max_state_dim,
+            action_dim: cfg.max_action_dim,
+            chunk: cfg.chunk_size,
+            point_token: false,
+        }
+    }
+
+    /// `point_state_proj`, `residual_in_proj`, `residual_out_proj`: `N·(3C+1)` point-state
+    /// inputs, `N·3` residuals per step, `H` steps.
+    pub fn points(a4a: &A4aConfig, variant: Variant) -> Self {
+        Interfaces {
+            state_proj: "point_state_proj",
+            in_proj: "residual_in_proj",
+            out_proj: "residual_out_proj",
+            state_dim: a4a.point_state_len(),
+            action_dim: a4a.residual_dim(),
+            chunk: a4a.horizon,
+            point_token: variant == Variant::Pi05,
+        }
+    }
+}
+
 /// Suffix (action expert) inputs that do not change across denoising steps.
 struct StateHead {
     state_proj: Linear,
@@ -311,7 +363,10 @@ pub struct Pi0Model {
     action_out_proj: Linear,
     state_head: Option<StateHead>,
     time_mlp: Option<TimeMlp>,
+    /// π0.5 stage one: the point-state projector into the prefix.
+    point_proj: Option<Linear>,
     chunk_size: usize,
+    max_state_dim: usize,
     max_action_dim: usize,
     min_period: f64,
     max_period: f64,
@@ -322,6 +377,11 @@ impl Pi0Model {
     /// Loads the network from `weights` (any key vintage), sizes from tensor shapes. Fails on a
     /// missing or mis-shaped tensor and on tensors the network does not know.
     pub fn load(cfg: &Config, weights: &Arc<Weights>, device: &Device) -> Result<Self> {
+        Self::load_with(cfg, &Interfaces::native(cfg), weights, device)
+    }
+
+    /// [`Pi0Model::load`] with the given interface modules (stage one: [`Interfaces::points`]).
+    pub fn load_with(cfg: &Config, interfaces: &Interfaces, weights: &Arc<Weights>, device: &Device) -> Result<Self> {
         let variant = cfg.variant().ok_or_else(|| {
             PolicyError::Internal(format!("config type {:?} is neither pi0 nor pi05", cfg.policy_type))
         })?;
@@ -329,7 +389,7 @@ impl Pi0Model {
         let shapes = Shapes { weights, map: &map };
         let rename = map.clone();
         let vb = weights.var_builder(DType::F32, device).rename_f(move |name| rename.resolve(name));
-        let model = Self::new(cfg, variant, &shapes, vb, device).map_err(|e| named(weights, e))?;
+        let model = Self::new(cfg, interfaces, variant, &shapes, vb, device).map_err(|e| named(weights, e))?;
         let consumed = weights.consumed();
         let unexpected: Vec<String> =
             weights.keys().into_iter().filter(|k| !consumed.contains(k) && !map.ignorable(k)).collect();
@@ -342,7 +402,14 @@ impl Pi0Model {
         Ok(model)
     }
 
-    fn new(cfg: &Config, variant: Variant, shapes: &Shapes, vb: VarBuilder, device: &Device) -> Result<Self> {
+    fn new(
+        cfg: &Config,
+        interfaces: &Interfaces,
+        variant: Variant,
+        shapes: &Shapes,
+        vb: VarBuilder,
+        device: &Device,
+    ) -> Result<Self> {
         let vb_m = vb.pp("model");
         let vb_pwe = vb_m.pp("paligemma_with_expert");
         let vb_pali = vb_pwe.pp("paligemma").pp("model");
@@ -374,7 +441,7 @@ impl Pi0Model {
         let vb_lang = vb_pali.pp("language_model");
         let vb_expert = vb_pwe.pp("gemma_expert").pp("model");
         let vlm_cfg = gemma_config(shapes, &vb_lang, None)?;
-        let action_in = vb_m.pp("action_in_proj");
+        let action_in = vb_m.pp(interfaces.in_proj);
         let expert_width = shapes.dim(&action_in, "weight", 0)?;
         let expert_cfg = gemma_config(shapes, &vb_expert, (variant == Variant::Pi05).then_some(expert_width))?;
         if vlm_cfg.num_hidden_layers != expert_cfg.num_hidden_layers
@@ -399,13 +466,17 @@ impl Pi0Model {
         let vlm = Gemma::new(&vlm_cfg, false, vb_lang)?;
         let expert = Gemma::new(&expert_cfg, true, vb_expert)?;
 
-        let (ms, ma) = (cfg.max_state_dim, cfg.max_action_dim);
+        let (ms, ma) = (interfaces.state_dim, interfaces.action_dim);
         let action_in_proj = linear(ma, expert_width, action_in)?;
-        let action_out_proj = linear(expert_width, ma, vb_m.pp("action_out_proj"))?;
+        let action_out_proj = linear(expert_width, ma, vb_m.pp(interfaces.out_proj))?;
+        let point_proj = match interfaces.point_token {
+            true => Some(linear(ms, vlm_width, vb_m.pp(interfaces.state_proj))?),
+            false => None,
+        };
         let (state_head, time_mlp) = match variant {
             Variant::Pi0 => (
                 Some(StateHead {
-                    state_proj: linear(ms, expert_width, vb_m.pp("state_proj"))?,
+                    state_proj: linear(ms, expert_width, vb_m.pp(interfaces.state_proj))?,
                     action_time_mlp_in: linear(2 * expert_width, expert_width, vb_m.pp("action_time_mlp_in"))?,
                     action_time_mlp_out: linear(expert_width, expert_width, vb_m.pp("action_time_mlp_out"))?,
                 }),
@@ -432,7 +503,9 @@ impl Pi0Model {
             action_out_proj,
             state_head,
             time_mlp,
-            chunk_size: cfg.chunk_size,
+            point_proj,
+            chunk_size: interfaces.chunk,
+            max_state_dim: ms,
             max_action_dim: ma,
             min_period: cfg.min_period,
             max_period: cfg.max_period,
@@ -482,6 +555,12 @@ impl Pi0Model {
         let lang = self.embed_tokens.index_select(&tokens.flatten_all()?, 0)?.reshape((b_sz, seq_len, ()))?;
         parts.push((lang * self.embed_scale)?);
         Ok(Tensor::cat(&parts, 1)?)
+    }
+
+    /// π0.5 stage one: the point-state token `[B, 1, width]` appended to the prefix (not scaled).
+    pub fn embed_point_token(&self, point_state: &Tensor) -> Result<Tensor> {
+        let proj = self.point_proj.as_ref().ok_or_else(|| PolicyError::Internal("no point-state projector".into()))?;
+        Ok(proj.forward(point_state)?.unsqueeze(1)?)
     }
 
     /// Runs the prefix through the PaliGemma LM once and keeps each layer's K/V; `pad[b]` marks
@@ -588,6 +667,16 @@ impl Pi0Model {
     pub fn max_action_dim(&self) -> usize {
         self.max_action_dim
     }
+
+    /// Width of the state (or point-state) input.
+    pub fn max_state_dim(&self) -> usize {
+        self.max_state_dim
+    }
+
+    /// Flow-matching tokens per sample.
+    pub fn chunk_size(&self) -> usize {
+        self.chunk_size
+    }
 }
 
 fn origin(weights: &Weights) -> PathBuf {
@@ -655,11 +744,19 @@ pub fn discretize_state(x: f32) -> i64 {
 
 /// The π0.5 prompt: `"Task: {clean}, State: {bins};\nAction: "`.
 pub fn pi05_prompt(task: &str, normalized_state: &[f32]) -> String {
-    // Python's `str.strip()` whitespace set: Unicode White_Space plus the ASCII separators.
-    let cleaned =
-        task.trim_matches(|c: char| c.is_whitespace() || ('\u{1c}'..='\u{1f}').contains(&c)).replace(['_', '\n'], " ");
     let bins: Vec<String> = normalized_state.iter().map(|&x| discretize_state(x).to_string()).collect();
-    format!("Task: {cleaned}, State: {};\nAction: ", bins.join(" "))
+    format!("Task: {}, State: {};\nAction: ", pi05_clean(task), bins.join(" "))
+}
+
+/// The prompt of a stage-one π0.5, whose point state enters as a token: π0.5's without the
+/// `State: …` part, `"Task: {clean};\nAction: "` (docs/model-formats.md).
+pub fn pi05_affordance_prompt(task: &str) -> String {
+    format!("Task: {};\nAction: ", pi05_clean(task))
+}
+
+fn pi05_clean(task: &str) -> String {
+    // Python's `str.strip()` whitespace set: Unicode White_Space plus the ASCII separators.
+    task.trim_matches(|c: char| c.is_whitespace() || ('\u{1c}'..='\u{1f}').contains(&c)).replace(['_', '\n'], " ")
 }
 
 /// A request after [`Pi0Policy::prepare`].
@@ -669,10 +766,12 @@ struct Job {
     images: Vec<Vec<f32>>,
     tokens: Vec<u32>,
     mask: Vec<bool>,
-    /// π0: normalised state padded to `max_state_dim`.
+    /// π0: normalised state padded to `max_state_dim`; stage one: the point state.
     state: Vec<f32>,
     noise: Vec<f32>,
     num_steps: usize,
+    /// Stage one: the query, for decoding the residuals.
+    points: Option<PointQuery>,
 }
 
 /// Stacked model inputs of one batch (what lerobot's `predict_action_chunk` sees after the
@@ -685,8 +784,10 @@ pub struct BatchInputs {
     pub tokens: Tensor,
     /// `[B][L]` language attention mask.
     pub lang_mask: Vec<Vec<bool>>,
-    /// π0: `[B, max_state_dim]` normalised padded state.
+    /// π0: `[B, max_state_dim]` normalised padded state (stage one: the point state).
     pub state: Option<Tensor>,
+    /// π0.5 stage one: `[B, N·(3C+1)]` point state, one more prefix token.
+    pub points: Option<Tensor>,
     /// `[B, chunk, max_action_dim]`.
     pub noise: Tensor,
     /// Euler steps.
@@ -694,12 +795,16 @@ pub struct BatchInputs {
 }
 
 impl BatchInputs {
-    /// Valid-token rows of the prefix: image tokens, then the language mask.
+    /// Valid-token rows of the prefix: image tokens, then the language mask (then the point
+    /// token of a stage-one π0.5).
     pub fn prefix_pad(&self, patches_per_image: usize) -> Vec<Vec<bool>> {
         self.lang_mask
             .iter()
             .map(|m| {
-                std::iter::repeat_n(true, self.images.len() * patches_per_image).chain(m.iter().copied()).collect()
+                std::iter::repeat_n(true, self.images.len() * patches_per_image)
+                    .chain(m.iter().copied())
+                    .chain(self.points.is_some().then_some(true))
+                    .collect()
             })
             .collect()
     }
@@ -715,6 +820,8 @@ pub struct Pi0Policy {
     max_length: usize,
     normalizer: Normalizer,
     unnormalizer: Normalizer,
+    /// Stage one: the `a4a` block.
+    a4a: Option<A4aConfig>,
     device: Device,
 }
 
@@ -730,8 +837,13 @@ impl Pi0Policy {
         if config.use_relative_actions {
             return Err(PolicyError::checkpoint(&config_path, "use_relative_actions is not supported"));
         }
+        let a4a = A4aConfig::read(&config_path)?;
+        let interfaces = match &a4a {
+            Some(block) => Interfaces::points(block, variant),
+            None => Interfaces::native(&config),
+        };
         let weights = Weights::open(&safetensors_files(dir, "model")?)?;
-        let model = Pi0Model::load(&config, &weights, device)?;
+        let model = Pi0Model::load_with(&config, &interfaces, &weights, device)?;
 
         let (normalizer, max_length_step) = match dir.join(PREPROCESSOR_FILE).is_file() {
             true => {
@@ -829,26 +941,48 @@ impl Pi0Policy {
                 required: false,
             })
             .collect();
-        let spec = PolicySpec {
-            family: match variant {
-                Variant::Pi0 => Family::Pi0,
-                Variant::Pi05 => Family::Pi05,
+        let family = match variant {
+            Variant::Pi0 => Family::Pi0,
+            Variant::Pi05 => Family::Pi05,
+        };
+        let spec = match &a4a {
+            // Stage one: no robot state or actions; the native features describe stage two.
+            Some(block) => PolicySpec {
+                family,
+                stage: Stage::Affordance,
+                cameras,
+                state_dim: None,
+                action_dim: 0,
+                action_names: Vec::new(),
+                chunk_size: 0,
+                history_frames: 0,
+                num_steps: Some(config.num_inference_steps),
+                noise_shape: Some(vec![interfaces.chunk, interfaces.action_dim]),
+                affordance: Some(block.spec()),
+                needs_instruction: true,
+                normalized: true,
+                unnorm_keys: Vec::new(),
+                default_unnorm_key: None,
+                dtype: "f32".into(),
             },
-            stage: Stage::Action,
-            cameras,
-            state_dim: Some(state_dim.unwrap_or(0)).filter(|&d| d > 0),
-            action_dim,
-            action_names: Vec::new(),
-            chunk_size: config.chunk_size,
-            history_frames: 0,
-            num_steps: Some(config.num_inference_steps),
-            noise_shape: Some(vec![config.chunk_size, config.max_action_dim]),
-            affordance: None,
-            needs_instruction: true,
-            normalized: normalizer.covers(STATE_KEY) || unnormalizer.covers(ACTION_KEY),
-            unnorm_keys: Vec::new(),
-            default_unnorm_key: None,
-            dtype: "f32".into(),
+            None => PolicySpec {
+                family,
+                stage: Stage::Action,
+                cameras,
+                state_dim: Some(state_dim.unwrap_or(0)).filter(|&d| d > 0),
+                action_dim,
+                action_names: Vec::new(),
+                chunk_size: config.chunk_size,
+                history_frames: 0,
+                num_steps: Some(config.num_inference_steps),
+                noise_shape: Some(vec![config.chunk_size, config.max_action_dim]),
+                affordance: None,
+                needs_instruction: true,
+                normalized: normalizer.covers(STATE_KEY) || unnormalizer.covers(ACTION_KEY),
+                unnorm_keys: Vec::new(),
+                default_unnorm_key: None,
+                dtype: "f32".into(),
+            },
         };
         Ok(Pi0Policy {
             spec,
@@ -859,6 +993,7 @@ impl Pi0Policy {
             max_length,
             normalizer,
             unnormalizer,
+            a4a,
             device: device.clone(),
         })
     }
@@ -907,21 +1042,27 @@ impl Pi0Policy {
             lang_mask.push(j.mask[..n].iter().copied().chain(std::iter::repeat_n(false, seq_len - n)).collect());
         }
         let tokens = Tensor::from_vec(tokens, (b_sz, seq_len), dev)?;
-        let state = match self.model.variant() {
-            Variant::Pi0 => {
-                let data: Vec<f32> = jobs.iter().flat_map(|j| j.state.iter().copied()).collect();
-                Some(Tensor::from_vec(data, (b_sz, self.config.max_state_dim), dev)?)
-            }
-            Variant::Pi05 => None,
+        let state_rows = || -> Result<Tensor> {
+            let data: Vec<f32> = jobs.iter().flat_map(|j| j.state.iter().copied()).collect();
+            Ok(Tensor::from_vec(data, (b_sz, self.model.max_state_dim()), dev)?)
+        };
+        let (state, points) = match (self.model.variant(), &self.a4a) {
+            (Variant::Pi0, _) => (Some(state_rows()?), None),
+            (Variant::Pi05, Some(_)) => (None, Some(state_rows()?)),
+            (Variant::Pi05, None) => (None, None),
         };
         let noise: Vec<f32> = jobs.iter().flat_map(|j| j.noise.iter().copied()).collect();
-        let noise = Tensor::from_vec(noise, (b_sz, self.config.chunk_size, self.config.max_action_dim), dev)?;
-        Ok(BatchInputs { images, tokens, lang_mask, state, noise, num_steps: first.num_steps })
+        let noise = Tensor::from_vec(noise, (b_sz, self.model.chunk_size(), self.model.max_action_dim()), dev)?;
+        Ok(BatchInputs { images, tokens, lang_mask, state, points, noise, num_steps: first.num_steps })
     }
 
-    /// Normalised actions `[B, chunk, max_action_dim]` for stacked inputs.
+    /// Normalised actions `[B, chunk, max_action_dim]` for stacked inputs (stage one: normalised
+    /// residuals `[B, H, N·3]`).
     pub fn run(&self, inputs: &BatchInputs) -> Result<Tensor> {
-        let prefix = self.model.embed_prefix(&inputs.images, &inputs.tokens)?;
+        let mut prefix = self.model.embed_prefix(&inputs.images, &inputs.tokens)?;
+        if let Some(points) = &inputs.points {
+            prefix = Tensor::cat(&[&prefix, &self.model.embed_point_token(points)?], 1)?;
+        }
         let pad = inputs.prefix_pad(self.model.vision_config().num_patches());
         let cache = self.model.prefill(&prefix, &pad)?;
         self.model.sample(&cache, &inputs.noise, inputs.state.as_ref(), inputs.num_steps)
@@ -955,6 +1096,78 @@ impl Pi0Policy {
     }
 }
 
+impl Pi0Policy {
+    /// Prompt ids and mask: pre-tokenised ids as they are, text through `template` and the
+    /// tokenizer; ids outside the vocabulary are refused.
+    fn prompt(&self, req: &Request, template: impl Fn(&str) -> String) -> Result<(Vec<u32>, Vec<bool>)> {
+        let vocab = self.model.vocab_size();
+        let (tokens, mask) = match &req.observation.instruction {
+            Instruction::Tokens { ids, mask } => {
+                let tokens = ids
+                    .iter()
+                    .enumerate()
+                    .map(|(i, &id)| {
+                        u32::try_from(id).ok().filter(|&v| (v as usize) < vocab).ok_or_else(|| {
+                            PolicyError::invalid(
+                                format!("observation.instruction.tokens[{i}]"),
+                                format!("{id} is outside the vocabulary of {vocab}"),
+                            )
+                        })
+                    })
+                    .collect::<Result<Vec<u32>>>()?;
+                (tokens, mask.clone())
+            }
+            Instruction::Text(text) => self.tokenize(&template(text))?,
+            Instruction::None => {
+                return Err(PolicyError::invalid("observation.instruction", "the model needs an instruction"));
+            }
+        };
+        if let Some(i) = tokens.iter().position(|&t| t as usize >= vocab) {
+            return Err(PolicyError::Tokenizer(format!(
+                "token id {} at {i} is outside the model's vocabulary of {vocab}",
+                tokens[i]
+            )));
+        }
+        Ok((tokens, mask))
+    }
+
+    /// The request's explicit noise or seeded noise of the model's shape, and the Euler steps.
+    fn noise_and_steps(&self, req: &Request) -> (Vec<f32>, usize) {
+        let n_noise = self.model.chunk_size() * self.model.max_action_dim();
+        let noise = match &req.sampling.noise {
+            Some(n) => n.values.clone(),
+            None => crate::sampling::gaussian(req.sampling.seed, n_noise),
+        };
+        (noise, req.sampling.num_steps.unwrap_or(self.config.num_inference_steps))
+    }
+
+    /// Stage one: the point state takes the state's place (π0) or becomes a prefix token
+    /// (π0.5); the robot state, if sent, is ignored.
+    fn prepare_points(
+        &self,
+        req: &Request,
+        block: &A4aConfig,
+        images: Vec<Vec<f32>>,
+        present_bits: u64,
+    ) -> Result<Prepared> {
+        let query = req.points.clone().ok_or_else(|| PolicyError::invalid("query", "missing"))?;
+        let state = affordance::encode_point_state(&query, &block.point_stats);
+        let (tokens, mask) = self.prompt(req, |text| match self.model.variant() {
+            Variant::Pi0 => {
+                if text.ends_with('\n') {
+                    text.to_string()
+                } else {
+                    format!("{text}\n")
+                }
+            }
+            Variant::Pi05 => pi05_affordance_prompt(text),
+        })?;
+        let (noise, num_steps) = self.noise_and_steps(req);
+        let key = BatchKey(vec![present_bits, num_steps as u64]);
+        Ok(Prepared::new(key, Job { images, tokens, mask, state, noise, num_steps, points: Some(query) }))
+    }
+}
+
 impl Policy for Pi0Policy {
     fn spec(&self) -> &PolicySpec {
         &self.spec
@@ -978,6 +1191,9 @@ impl Policy for Pi0Policy {
             ));
         }
 
+        if let Some(block) = &self.a4a {
+            return self.prepare_points(req, block, images, present_bits);
+        }
         let mut state = req.observation.state.clone().unwrap_or_default();
         if let Some(d) = self.normalizer.dim(STATE_KEY)
             && d != state.len()
@@ -989,54 +1205,25 @@ impl Policy for Pi0Policy {
         }
         self.normalizer.normalize(STATE_KEY, &mut state)?;
 
-        let (tokens, mask) = match (&req.observation.instruction, self.model.variant()) {
-            (Instruction::Tokens { ids, mask }, _) => {
-                let vocab = self.model.vocab_size();
-                let tokens = ids
-                    .iter()
-                    .enumerate()
-                    .map(|(i, &id)| {
-                        u32::try_from(id).ok().filter(|&v| (v as usize) < vocab).ok_or_else(|| {
-                            PolicyError::invalid(
-                                format!("observation.instruction.tokens[{i}]"),
-                                format!("{id} is outside the vocabulary of {vocab}"),
-                            )
-                        })
-                    })
-                    .collect::<Result<Vec<u32>>>()?;
-                (tokens, mask.clone())
+        let (tokens, mask) = self.prompt(req, |text| match self.model.variant() {
+            // `Pi0NewLineProcessor`: the prompt ends with exactly one added newline.
+            Variant::Pi0 => {
+                if text.ends_with('\n') {
+                    text.to_string()
+                } else {
+                    format!("{text}\n")
+                }
             }
-            (Instruction::Text(text), Variant::Pi0) => {
-                // `Pi0NewLineProcessor`: the prompt ends with exactly one added newline.
-                let text = if text.ends_with('\n') { text.clone() } else { format!("{text}\n") };
-                self.tokenize(&text)?
-            }
-            (Instruction::Text(text), Variant::Pi05) => self.tokenize(&pi05_prompt(text, &state))?,
-            (Instruction::None, _) => {
-                return Err(PolicyError::invalid("observation.instruction", "the model needs an instruction"));
-            }
-        };
-        let vocab = self.model.vocab_size();
-        if let Some(i) = tokens.iter().position(|&t| t as usize >= vocab) {
-            return Err(PolicyError::Tokenizer(format!(
-                "token id {} at {i} is outside the model's vocabulary of {vocab}",
-                tokens[i]
-            )));
-        }
-
+            Variant::Pi05 => pi05_prompt(text, &state),
+        })?;
         if self.model.variant() == Variant::Pi0 {
-            state.resize(self.config.max_state_dim, 0.0);
+            state.resize(self.model.max_state_dim(), 0.0);
         } else {
             state.clear();
         }
-        let n_noise = self.config.chunk_size * self.config.max_action_dim;
-        let noise = match &req.sampling.noise {
-            Some(n) => n.values.clone(),
-            None => crate::sampling::gaussian(req.sampling.seed, n_noise),
-        };
-        let num_steps = req.sampling.num_steps.unwrap_or(self.config.num_inference_steps);
+        let (noise, num_steps) = self.noise_and_steps(req);
         let key = BatchKey(vec![present_bits, num_steps as u64]);
-        Ok(Prepared::new(key, Job { images, tokens, mask, state, noise, num_steps }))
+        Ok(Prepared::new(key, Job { images, tokens, mask, state, noise, num_steps, points: None }))
     }
 
     fn forward(&self, batch: &[&Prepared], events: &mut dyn EventSink) -> Result<Vec<Output>> {
@@ -1046,6 +1233,20 @@ impl Policy for Pi0Policy {
         }
         let inputs = self.batch_inputs(batch)?;
         let actions = self.run(&inputs)?;
+        if let Some(block) = &self.a4a {
+            let residuals = actions.flatten_from(1)?.to_vec2::<f32>()?;
+            return batch
+                .iter()
+                .zip(&residuals)
+                .map(|(p, r)| {
+                    let query =
+                        p.get::<Job>()?.points.as_ref().ok_or_else(|| {
+                            PolicyError::Internal("a prepared stage-one job has no query points".into())
+                        })?;
+                    Ok(Output::Tracks(affordance::decode_tracks(query, r, &block.residual_stats)?))
+                })
+                .collect();
+        }
         let dim = self.spec.action_dim;
         let chunk = self.config.chunk_size;
         let actions = actions.narrow(2, 0, dim)?.contiguous()?.to_vec3::<f32>()?;

@@ -13,7 +13,7 @@ built smaller so the fixtures stay small, with the point interfaces of docs/mode
 Both then run `a4a-server transfer` ($A4A_SERVER, default `cargo run -p a4a-server`), load the
 result strictly into the reference networks and record stage-two outputs on it.
 
-Writes OUT/openvla_stage1/ and OUT/oft_stage1/ (checkpoints + fixture.safetensors + cases.json).
+Writes OUT/openvla_stage1/, OUT/oft_stage1/ (checkpoints) and OUT/cases/<name>.{safetensors,json}.
 Usage: python make_openvla_fixtures.py OUT_DIR   (see run.sh for the pinned environment)
 """
 
@@ -35,9 +35,7 @@ sys.path.insert(0, str(ROOT / "tests" / "parity" / "openvla"))
 import make_fixtures as ov  # noqa: E402  the OpenVLA reference's networks and pre-processing
 
 # Smaller than the stage-two fixtures (head dims stay real: DINOv2 64, SigLIP 72, Llama 128).
-ov.D_DINO, ov.DEPTH_DINO = 64, 2
-ov.D_SIG, ov.DEPTH_SIG = 72, 2
-ov.LAYERS, ov.FFN = 1, 64
+DIMS = ov.Dims(dino=64, dino_depth=2, siglip=72, siglip_depth=2, hidden=128, layers=1, ffn=64)
 
 N, C, H = 4, 2, 3
 D_S = 3 * C + 1
@@ -65,7 +63,7 @@ class ResidualHead(torch.nn.Module):
 
     def __init__(self):
         super().__init__()
-        self.model = ov.MLPResNet(2, T * ov.HIDDEN, ov.HIDDEN, N * 3)
+        self.model = ov.MLPResNet(2, T * DIMS.hidden, DIMS.hidden, N * 3)
 
 
 def point_state(points, valid):
@@ -131,7 +129,7 @@ def load_native(dst, stage1_sd):
     sd = {}
     for f in files:
         sd.update(load_file(str(f)))
-    native = ov.Prismatic(seed=0)
+    native = ov.Prismatic(seed=0, dims=DIMS)
     for prefix, module in [("vision_backbone.featurizer.", native.dino), ("vision_backbone.fused_featurizer.", native.sig),
                            ("projector.", native.projector), ("language_model.", native.llm)]:
         part = {k[len(prefix):]: v.float() for k, v in sd.items() if k.startswith(prefix)}
@@ -162,8 +160,8 @@ def greedy(model, tok, image, instruction, n, prefix_extra=None, center_crop=Fal
 
 def openvla(out, tok, rng, images):
     gen = torch.Generator().manual_seed(41)
-    model = ov.Prismatic(seed=31)
-    projector = ov.ProprioProjector(ov.HIDDEN, N * D_S).eval()
+    model = ov.Prismatic(seed=31, dims=DIMS)
+    projector = ov.ProprioProjector(DIMS.hidden, N * D_S).eval()
     ov.randomize(projector, gen)
     ov.round_bf16_(projector)
     norm_stats = {"bridge_tiny": {"action": ov.stats(rng, ov.ACTION_DIM, [True] * 6 + [False]),
@@ -196,8 +194,8 @@ def openvla(out, tok, rng, images):
 
 def oft(out, tok, rng, images):
     gen = torch.Generator().manual_seed(42)
-    model = ov.Prismatic(seed=32)
-    projector = ov.ProprioProjector(ov.HIDDEN, N * D_S).eval()
+    model = ov.Prismatic(seed=32, dims=DIMS)
+    projector = ov.ProprioProjector(DIMS.hidden, N * D_S).eval()
     head = ResidualHead().eval()
     for m in (projector, head):
         ov.randomize(m, gen)
@@ -231,7 +229,7 @@ def oft(out, tok, rng, images):
             hidden = model.llm(inputs_embeds=seq, attention_mask=torch.ones(1, 1, n, n),
                                output_hidden_states=True).hidden_states[-1]
             start = vision.shape[1] + len(ids) - 1  # the shifted slice: from the last prompt token
-            x = head.model(hidden[:, start: start + n_ph].reshape(1, H, T * ov.HIDDEN)).reshape(H, N * 3).float().numpy()
+            x = head.model(hidden[:, start: start + n_ph].reshape(1, H, T * DIMS.hidden)).reshape(H, N * 3).float().numpy()
         tensors.update({f"case{i}.points": torch.tensor(points), f"case{i}.valid": torch.tensor(valid.astype(np.uint8)),
                         f"case{i}.point_state": torch.tensor(ps), f"case{i}.residuals": torch.tensor(x),
                         f"case{i}.tracks": torch.tensor(decode(points, valid, x, OFT_STATS))})
@@ -261,8 +259,9 @@ def main():
     for make in (openvla, oft):
         d, tensors, cases = make(out, tok, rng, images)
         tensors.update({name: torch.from_numpy(img) for name, img in images.items()})
-        save_file(tensors, str(d / "fixture.safetensors"))
-        ov.write_json(str(d / "cases.json"), cases)
+        (out / "cases").mkdir(parents=True, exist_ok=True)
+        save_file(tensors, str(out / "cases" / f"{d.name}.safetensors"))
+        ov.write_json(str(out / "cases" / f"{d.name}.json"), cases)
         print(d.name, "stage-two tokens", cases["stage2"]["action_tokens"])
 
 

@@ -24,3 +24,6 @@ venv() {  # venv NAME REQUIREMENTS: create once, install the pins when they are 
 
 py="$(venv openvla-ref "$root/tests/parity/openvla/requirements.txt")"
 "$py" "$here/make_openvla_fixtures.py" "$out"
+
+py="$(venv pi0-lerobot "$root/tests/parity/pi0/requirements.txt")"
+"$py" "$here/make_pi0_fixtures.py" "$out"
