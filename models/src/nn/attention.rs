@@ -3,6 +3,8 @@
 
 use candle_core::{Device, Result, Tensor};
 
+use super::softmax::softmax_last_dim;
+
 /// Additive value of a masked position (openpi's `OPENPI_ATTENTION_MASK_VALUE`); finite so that
 /// fully masked (padding) query rows stay NaN-free.
 pub const MASK_VALUE: f32 = -2.381_976_3e38;
@@ -20,8 +22,9 @@ pub fn attention(q: &Tensor, k: &Tensor, v: &Tensor, mask: Option<&Tensor>, scal
     }
     let n_rep = n_heads / n_kv_heads;
     let q = q.contiguous()?.reshape((b_sz, n_kv_heads, n_rep * q_len, head_dim))?;
-    // Scale after the product, as the reference does (`q @ kᵀ * scaling`).
-    let scores = (q.matmul(&k.t()?)? * scale)?;
+    // The reference scales the product (`q @ kᵀ * scaling`); scaling q instead is bit-identical
+    // when the scale is a power of two (Gemma's 1/16) and touches fewer values.
+    let scores = if is_power_of_two(scale) { (q * scale)?.matmul(&k.t()?)? } else { (q.matmul(&k.t()?)? * scale)? };
     let scores = match mask {
         Some(mask) => scores
             .reshape((b_sz, n_kv_heads, n_rep, q_len, kv_len))?
@@ -29,12 +32,16 @@ pub fn attention(q: &Tensor, k: &Tensor, v: &Tensor, mask: Option<&Tensor>, scal
             .reshape((b_sz, n_kv_heads, n_rep * q_len, kv_len))?,
         None => scores,
     };
-    let probs = candle_nn::ops::softmax_last_dim(&scores)?;
+    let probs = softmax_last_dim(&scores)?;
     probs.matmul(&v.contiguous()?)?.reshape((b_sz, n_heads, q_len, head_dim))?.transpose(1, 2)?.reshape((
         b_sz,
         q_len,
         n_heads * head_dim,
     ))
+}
+
+fn is_power_of_two(x: f64) -> bool {
+    x > 0.0 && x.is_finite() && x.to_bits() & ((1u64 << 52) - 1) == 0
 }
 
 /// Which keys each query may see, big_vision style: token `i` sees token `j` iff both are valid

@@ -114,6 +114,18 @@ impl Attention {
         })
     }
 
+    fn heads(&self, xs: Tensor, n: usize) -> Result<Tensor> {
+        let (b_sz, seq_len, _) = xs.dims3()?;
+        xs.reshape((b_sz, seq_len, n, self.head_dim))?.transpose(1, 2)
+    }
+
+    /// This pass's K (rotated) and V.
+    fn kv(&self, xs: &Tensor, cos_sin: &(Tensor, Tensor)) -> Result<LayerKv> {
+        let k = self.heads(self.k_proj.forward(xs)?, self.num_kv_heads)?;
+        let v = self.heads(self.v_proj.forward(xs)?, self.num_kv_heads)?.contiguous()?;
+        Ok(LayerKv { k: rope::apply(&k, &cos_sin.0, &cos_sin.1)?, v })
+    }
+
     fn forward(
         &self,
         xs: &Tensor,
@@ -121,14 +133,9 @@ impl Attention {
         mask: &Tensor,
         prefix: Option<&LayerKv>,
     ) -> Result<(Tensor, LayerKv)> {
-        let (b_sz, seq_len, _) = xs.dims3()?;
-        let heads = |t: Tensor, n: usize| t.reshape((b_sz, seq_len, n, self.head_dim))?.transpose(1, 2);
-        let q = heads(self.q_proj.forward(xs)?, self.num_heads)?;
-        let k = heads(self.k_proj.forward(xs)?, self.num_kv_heads)?;
-        let v = heads(self.v_proj.forward(xs)?, self.num_kv_heads)?.contiguous()?;
+        let q = self.heads(self.q_proj.forward(xs)?, self.num_heads)?;
         let q = rope::apply(&q, &cos_sin.0, &cos_sin.1)?;
-        let k = rope::apply(&k, &cos_sin.0, &cos_sin.1)?;
-        let own = LayerKv { k, v };
+        let own = self.kv(xs, cos_sin)?;
         let ys = match prefix {
             Some(p) => {
                 let k = Tensor::cat(&[&p.k, &own.k], 2)?;
@@ -256,6 +263,24 @@ impl Gemma {
             kvs.push(kv);
         }
         Ok((xs, kvs))
+    }
+
+    /// The K/V of every layer for `xs` `[B, L, W]` under `mask` `[B, 1, L, L]`, and nothing else:
+    /// the last layer stops after its K/V projections, since its output is never read.
+    pub fn prefill(&self, xs: &Tensor, cos_sin: &(Tensor, Tensor), mask: &Tensor) -> Result<Vec<LayerKv>> {
+        let mut xs = xs.clone();
+        let mut kvs = Vec::with_capacity(self.layers.len());
+        for (i, layer) in self.layers.iter().enumerate() {
+            if i + 1 == self.layers.len() {
+                let (h, _) = layer.input_layernorm.forward(&xs, None)?;
+                kvs.push(layer.self_attn.kv(&h, cos_sin)?);
+            } else {
+                let (ys, kv) = layer.forward(&xs, None, cos_sin, mask, None)?;
+                xs = ys;
+                kvs.push(kv);
+            }
+        }
+        Ok(kvs)
     }
 
     /// The final norm (adaptive stacks discard its gate).

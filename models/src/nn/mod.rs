@@ -5,3 +5,4 @@ pub mod attention;
 pub mod gemma;
 pub mod rope;
 pub mod siglip;
+pub mod softmax;

@@ -277,13 +277,14 @@ fn gemma_config(shapes: &Shapes, vb: &VarBuilder, adarms_cond_dim: Option<usize>
     })
 }
 
-/// Suffix (action expert) inputs that do not change across denoising steps.
+/// π0's suffix heads: the state token and the action + time MLP.
 struct StateHead {
     state_proj: Linear,
     action_time_mlp_in: Linear,
     action_time_mlp_out: Linear,
 }
 
+/// π0.5's time MLP, whose output conditions every adaRMS norm of the expert.
 struct TimeMlp {
     time_mlp_in: Linear,
     time_mlp_out: Linear,
@@ -493,7 +494,7 @@ impl Pi0Model {
         let mask = additive_mask(&allowed, dev)?;
         let positions: Vec<Vec<i64>> = pad.iter().map(|p| cumsum_positions(p, 0)).collect();
         let rope = self.vlm.rope_tables(&positions, dev)?;
-        let (_, layers) = self.vlm.forward_layers(prefix_embs, None, &rope, &mask, None)?;
+        let layers = self.vlm.prefill(prefix_embs, &rope, &mask)?;
 
         let suffix_len = self.suffix_len();
         let suffix_ar: Vec<bool> = (0..suffix_len).map(|i| self.suffix_starts_block(i)).collect();
