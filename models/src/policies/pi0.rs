@@ -112,6 +112,9 @@ pub struct Config {
     /// Largest period of the sinusoidal time embedding.
     #[serde(default = "defaults::max_period")]
     pub max_period: f64,
+    /// Names of the action dimensions (lerobot ≥ 0.6), if recorded.
+    #[serde(default)]
+    pub action_feature_names: Option<Vec<String>>,
     /// Relative actions (unsupported; rejected at load).
     #[serde(default)]
     pub use_relative_actions: bool,
@@ -839,7 +842,7 @@ impl Pi0Policy {
             cameras,
             state_dim: Some(state_dim.unwrap_or(0)).filter(|&d| d > 0),
             action_dim,
-            action_names: Vec::new(),
+            action_names: config.action_feature_names.clone().filter(|n| n.len() == action_dim).unwrap_or_default(),
             chunk_size: config.chunk_size,
             history_frames: 0,
             num_steps: Some(config.num_inference_steps),
