@@ -118,6 +118,9 @@ pub struct Config {
     /// Largest period of the sinusoidal time embedding.
     #[serde(default = "defaults::max_period")]
     pub max_period: f64,
+    /// Names of the action dimensions (lerobot ≥ 0.6), if recorded.
+    #[serde(default)]
+    pub action_feature_names: Option<Vec<String>>,
     /// Relative actions (unsupported; rejected at load).
     #[serde(default)]
     pub use_relative_actions: bool,
@@ -329,13 +332,14 @@ impl Interfaces {
     }
 }
 
-/// Suffix (action expert) inputs that do not change across denoising steps.
+/// π0's suffix heads: the state token and the action + time MLP.
 struct StateHead {
     state_proj: Linear,
     action_time_mlp_in: Linear,
     action_time_mlp_out: Linear,
 }
 
+/// π0.5's time MLP, whose output conditions every adaRMS norm of the expert.
 struct TimeMlp {
     time_mlp_in: Linear,
     time_mlp_out: Linear,
@@ -572,7 +576,7 @@ impl Pi0Model {
         let mask = additive_mask(&allowed, dev)?;
         let positions: Vec<Vec<i64>> = pad.iter().map(|p| cumsum_positions(p, 0)).collect();
         let rope = self.vlm.rope_tables(&positions, dev)?;
-        let (_, layers) = self.vlm.forward_layers(prefix_embs, None, &rope, &mask, None)?;
+        let layers = self.vlm.prefill(prefix_embs, &rope, &mask)?;
 
         let suffix_len = self.suffix_len();
         let suffix_ar: Vec<bool> = (0..suffix_len).map(|i| self.suffix_starts_block(i)).collect();
@@ -971,7 +975,7 @@ impl Pi0Policy {
                 cameras,
                 state_dim: Some(state_dim.unwrap_or(0)).filter(|&d| d > 0),
                 action_dim,
-                action_names: Vec::new(),
+                action_names: config.action_feature_names.clone().filter(|n| n.len() == action_dim).unwrap_or_default(),
                 chunk_size: config.chunk_size,
                 history_frames: 0,
                 num_steps: Some(config.num_inference_steps),
