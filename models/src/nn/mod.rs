@@ -7,5 +7,6 @@ pub mod llama;
 pub mod octo;
 pub mod rope;
 pub mod siglip;
+pub mod softmax;
 pub mod t5;
 pub mod timm_vit;
