@@ -1,5 +1,6 @@
 //! A synchronous wrapper for callers without an async runtime (simulators, evaluation
-//! scripts, C++/Python bindings). Each client owns a small single-threaded runtime.
+//! scripts, C++/Python bindings). Each client owns a runtime with one background thread, which
+//! keeps the connection serviced between calls (HTTP/2 pings, a server's GOAWAY on shutdown).
 
 use std::sync::Arc;
 
@@ -17,8 +18,12 @@ pub struct Client {
 impl Client {
     /// Connects to `endpoint` (see [`crate::Client::connect`]).
     pub fn connect(endpoint: impl Into<String>) -> Result<Self> {
-        let runtime =
-            tokio::runtime::Builder::new_current_thread().enable_all().build().map_err(ClientError::Runtime)?;
+        let runtime = tokio::runtime::Builder::new_multi_thread()
+            .worker_threads(1)
+            .thread_name("a4a-client")
+            .enable_all()
+            .build()
+            .map_err(ClientError::Runtime)?;
         let inner = runtime.block_on(crate::Client::connect(endpoint))?;
         Ok(Client { inner, runtime: Arc::new(runtime) })
     }

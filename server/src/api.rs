@@ -163,6 +163,19 @@ fn decode_image(
     limits: &RequestLimits,
 ) -> Result<Image, ServeError> {
     let name = if format == ImageFormat::Jpeg { "JPEG" } else { "PNG" };
+    // The decoders parse untrusted bytes: a panic inside one is bad input, not a server fault.
+    std::panic::catch_unwind(|| decode_unguarded(img, format, name, field, limits)).unwrap_or_else(|_| {
+        Err(ServeError::invalid(format!("{field}.data"), format!("undecodable {name}: the decoder failed")))
+    })
+}
+
+fn decode_unguarded(
+    img: &pb::Image,
+    format: ImageFormat,
+    name: &str,
+    field: &str,
+    limits: &RequestLimits,
+) -> Result<Image, ServeError> {
     let bad = |e: image::ImageError| ServeError::invalid(format!("{field}.data"), format!("undecodable {name}: {e}"));
     let mut reader = ImageReader::with_format(Cursor::new(&img.data[..]), format);
     let mut decode_limits = image::Limits::default();
@@ -385,6 +398,30 @@ mod tests {
         assert!(image(raw_big, "cam", &limits()).is_err());
         let text = pb::Image { data: b"hello".to_vec(), encoding: 0, width: 0, height: 0 };
         assert!(image(text, "cam", &limits()).unwrap_err().to_string().contains("neither a JPEG nor a PNG"));
+    }
+
+    #[test]
+    fn corrupted_files_are_errors_not_panics() {
+        // Every truncation and a sweep of byte flips of a small JPEG and PNG: each must come
+        // back as Ok or an invalid-input error on the image's field.
+        for format in [ImageFormat::Jpeg, ImageFormat::Png] {
+            let good = encoded(format, 12, 10);
+            let mut variants: Vec<Vec<u8>> = (0..good.len()).map(|n| good[..n].to_vec()).collect();
+            for i in (0..good.len()).step_by(3) {
+                for flip in [0x01u8, 0x80, 0xFF] {
+                    let mut v = good.clone();
+                    v[i] ^= flip;
+                    variants.push(v);
+                }
+            }
+            for data in variants {
+                let encoding = if format == ImageFormat::Jpeg { 2 } else { 3 };
+                match image(pb::Image { data, encoding, width: 0, height: 0 }, "cam", &limits()) {
+                    Ok(img) => assert_eq!(img.check("cam").ok(), Some(())),
+                    Err(e) => assert!(field_of(e).starts_with("cam"), "wrong field"),
+                }
+            }
+        }
     }
 
     #[test]

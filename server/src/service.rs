@@ -74,7 +74,7 @@ impl Call {
             .get("grpc-timeout")
             .and_then(|v| v.to_str().ok())
             .and_then(api::parse_grpc_timeout)
-            .map(|d| received + d);
+            .and_then(|d| received.checked_add(d));
         Call { rpc, model: None, received, deadline }
     }
 

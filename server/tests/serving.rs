@@ -343,3 +343,30 @@ async fn the_drain_deadline_cancels_what_is_still_running() {
     tokio::time::timeout(PATIENCE, stopping).await.expect("shutdown ends").unwrap().unwrap();
     assert!(t0.elapsed() < PATIENCE);
 }
+
+#[test]
+fn the_blocking_client_needs_no_runtime_of_its_own() {
+    let runtime = tokio::runtime::Runtime::new().unwrap();
+    let double = Arc::new(Double::action());
+    let (server, _client) = runtime.block_on(serve(vec![model("m", double.clone(), limits(4, 0, 8))]));
+    let client = a4a_client::blocking::Client::connect(format!("http://{}", server.local_addr())).unwrap();
+    assert_eq!(client.list_models().unwrap()[0].name, "m");
+    assert_eq!(client.model_info("m").unwrap().chunk_size as usize, CHUNK);
+    let unary = client.predict_with("m", obs("b", 2, [1.0, 0.0, 0.0]), &PredictOptions::seeded(3)).unwrap();
+    assert_eq!(unary.chunk.values, double.expected(&domain_request("b", 2, [1.0, 0.0, 0.0], 3)));
+    let events: Vec<StreamEvent> = client
+        .predict_stream("m", obs("b", 2, [1.0, 0.0, 0.0]), &PredictOptions::seeded(3))
+        .unwrap()
+        .collect::<Result<_, _>>()
+        .unwrap();
+    assert!(matches!(events.last(), Some(StreamEvent::Done(_))), "{events:?}");
+    let streamed: Vec<f32> = events
+        .iter()
+        .filter_map(|e| if let StreamEvent::Step { action, .. } = e { Some(action.clone()) } else { None })
+        .flatten()
+        .collect();
+    assert_eq!(streamed, unary.chunk.values);
+    let err = client.predict("nope", obs("b", 2, [0.0; 3])).unwrap_err();
+    assert_eq!(err.code(), Some(Code::NotFound));
+    runtime.block_on(server.shutdown()).unwrap();
+}
