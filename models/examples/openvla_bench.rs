@@ -53,20 +53,24 @@ fn request(policy: &OpenVla, seed: u8) -> Result<Request> {
     })
 }
 
-/// Prefill, then `steps` greedy tokens with the cache, and the same tokens recomputing the
-/// whole sequence each step: (cached decode ms, recomputed decode ms).
-fn decode_times(policy: &OpenVla, batch: usize, steps: usize) -> Result<(f64, f64)> {
+/// Vision, prefill, then `steps` greedy tokens with the cache, and the same tokens recomputing
+/// the whole sequence each step: ms of (vision, prefill, cached decode, recomputed decode).
+fn decode_times(policy: &OpenVla, batch: usize, steps: usize) -> Result<[f64; 4]> {
     let llm = policy.net().llm();
     let req = request(policy, 0)?;
     let pixels = policy.image_pixels(&req.observation.images[0].1)?.repeat((batch, 1, 1, 1))?;
+    let t = Instant::now();
     let patches = policy.net().patches(&pixels)?;
+    let vision = t.elapsed().as_secs_f64() * 1e3;
     let ids = policy.prompt_ids(&req.observation.instruction)?;
     let text = llm.embed(&Tensor::new(ids.as_slice(), &Device::Cpu)?.unsqueeze(0)?.repeat((batch, 1))?)?;
     let seq = Tensor::cat(&[text.narrow(1, 0, 1)?, patches, text.narrow(1, 1, ids.len() - 1)?], 1)?;
     let mut layout = SeqLayout { pad_left: vec![0; batch], offset: 0, kind: AttentionKind::Causal };
     let mut cache = KvCache::new(llm.dims().num_layers, seq.dim(1)? + steps + 1);
+    let t = Instant::now();
     let h = llm.forward(&seq, &layout, Some(&mut cache))?;
     let mut next = llama::argmax_rows(&llm.logits(&llama::last_position(&h)?)?)?;
+    let prefill = t.elapsed().as_secs_f64() * 1e3;
     let t = Instant::now();
     let mut generated = vec![next.clone()];
     for _ in 0..steps {
@@ -86,7 +90,7 @@ fn decode_times(policy: &OpenVla, batch: usize, steps: usize) -> Result<(f64, f6
         let h = llm.forward(&seq, &layout, None)?;
         llama::argmax_rows(&llm.logits(&llama::last_position(&h)?)?)?;
     }
-    Ok((cached, t.elapsed().as_secs_f64() * 1e3))
+    Ok([vision, prefill, cached, t.elapsed().as_secs_f64() * 1e3])
 }
 
 fn main() -> Result<()> {
@@ -108,9 +112,11 @@ fn main() -> Result<()> {
         if !oft {
             let steps = policy.spec().action_dim - 1;
             let runs = (0..iters.max(1)).map(|_| decode_times(&policy, batch, steps)).collect::<Result<Vec<_>>>()?;
-            let cached = median(runs.iter().map(|r| r.0).collect());
-            let recomputed = median(runs.iter().map(|r| r.1).collect());
+            let part = |i: usize| median(runs.iter().map(|r| r[i]).collect());
+            let (cached, recomputed) = (part(2), part(3));
             let tokens = (steps * batch) as f64;
+            out["vision_ms"] = part(0).into();
+            out["prefill_ms"] = part(1).into();
             out["decode_cached_tok_s"] = (tokens / cached * 1e3).into();
             out["decode_recomputed_tok_s"] = (tokens / recomputed * 1e3).into();
         }
