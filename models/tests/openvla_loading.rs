@@ -343,3 +343,28 @@ fn heads_converted_to_safetensors_load_like_the_pickles() -> Result<()> {
     std::fs::remove_dir_all(&dir)?;
     Ok(())
 }
+
+#[test]
+fn stage_one_directories_are_refused_not_misread() -> Result<()> {
+    let dir = copy_dir(&fixtures().join("oft_tiny"), "stage1")?;
+    let path = dir.join("config.json");
+    let mut cfg: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&path)?)?;
+    cfg["a4a"] = serde_json::json!({
+        "format_version": 1, "stage": "affordance", "num_points": 4, "context_frames": 2, "horizon": 8,
+        "frame": "camera", "tokens_per_step": 7,
+        "point_stats": {"mean": [0.0, 0.0, 0.0], "std": [1.0, 1.0, 1.0]},
+        "residual_stats": {"normalization": "bounds", "low": [-1.0, -1.0, -1.0], "high": [1.0, 1.0, 1.0]}
+    });
+    std::fs::write(&path, serde_json::to_string(&cfg)?)?;
+    for f in ["action_head--5_checkpoint.pt", "proprio_projector--5_checkpoint.pt"] {
+        std::fs::rename(
+            dir.join(f),
+            dir.join(f.replace("action_head", "residual_head").replace("proprio_projector", "point_projector")),
+        )?;
+    }
+    assert_eq!(a4a_models::policies::detect(&dir)?, Family::OpenVlaOft);
+    let err = a4a_models::load(&dir, &LoadOptions::default()).err().context("loaded")?.to_string();
+    assert!(err.contains("stage-one"), "{err}");
+    std::fs::remove_dir_all(&dir)?;
+    Ok(())
+}

@@ -44,7 +44,12 @@ pub fn detect(dir: &Path) -> Result<Family> {
         let oft = std::fs::read_dir(dir)
             .map_err(|e| PolicyError::checkpoint(dir, e.to_string()))?
             .filter_map(|e| e.ok())
-            .any(|e| e.file_name().to_string_lossy().starts_with("action_head--"));
+            .any(|e| {
+                let name = e.file_name();
+                let name = name.to_string_lossy();
+                // OFT's L1 head, or its stage-one counterpart (docs/model-formats.md).
+                name.starts_with("action_head--") || name.starts_with("residual_head--")
+            });
         return Ok(if oft { Family::OpenVlaOft } else { Family::OpenVla });
     }
     if config.get("model").is_some_and(|m| m.get("observation_tokenizers").is_some()) {

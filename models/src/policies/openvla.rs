@@ -523,6 +523,12 @@ pub fn load(dir: &Path, opts: &LoadOptions, oft: bool) -> Result<OpenVla> {
         }
     }
     let config_path = dir.join("config.json");
+    if crate::affordance::A4aConfig::read(&config_path)?.is_some() {
+        return Err(PolicyError::checkpoint(
+            &config_path,
+            "a stage-one (affordance) OpenVLA checkpoint: this server loads OpenVLA / OFT action checkpoints only",
+        ));
+    }
     let mut cfg: PrismaticConfig = checkpoint::read_json(&config_path)?;
     // Like `get_vla` / `_load_dataset_stats`: a local dataset_statistics.json replaces norm_stats.
     let stats_path = dir.join("dataset_statistics.json");
