@@ -45,9 +45,9 @@ pub fn detect(dir: &Path) -> Result<Family> {
             .map_err(|e| PolicyError::checkpoint(dir, e.to_string()))?
             .filter_map(|e| e.ok())
             .any(|e| {
+                // The L1 head of stage two, or the residual head of a stage-one (affordance) OFT.
                 let name = e.file_name();
                 let name = name.to_string_lossy();
-                // OFT's L1 head, or its stage-one counterpart (docs/model-formats.md).
                 name.starts_with("action_head--") || name.starts_with("residual_head--")
             });
         return Ok(if oft { Family::OpenVlaOft } else { Family::OpenVla });
