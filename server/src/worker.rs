@@ -416,7 +416,7 @@ impl EventSink for EventRouter<'_> {
 }
 
 /// A request every model accepts: blank images at each camera's working size, zero state,
-/// an instruction when needed, zero query points, a fixed seed.
+/// an instruction when needed, zero query points, a fixed seed, a dataset key when required.
 pub fn warmup_request(policy: &dyn Policy) -> Request {
     let spec = policy.spec();
     let images = spec
@@ -446,6 +446,7 @@ pub fn warmup_request(policy: &dyn Policy) -> Request {
         },
         points,
         sampling,
-        unnorm_key: None,
+        // A model with several datasets and no default (OpenVLA's base checkpoint) needs a key.
+        unnorm_key: if spec.default_unnorm_key.is_none() { spec.unnorm_keys.first().cloned() } else { None },
     }
 }
