@@ -111,9 +111,15 @@ pub struct PrismaticConfig {
 pub struct DatasetStats {
     /// Action statistics.
     pub action: Stats,
-    /// Proprioceptive-state statistics (used by OFT).
-    #[serde(default)]
+    /// Proprioceptive-state statistics (used by OFT); absent when missing or malformed, since
+    /// OpenVLA never reads them and the pretraining mixture's entries vary.
+    #[serde(default, deserialize_with = "lenient_stats")]
     pub proprio: Option<Stats>,
+}
+
+fn lenient_stats<'de, D: serde::Deserializer<'de>>(d: D) -> std::result::Result<Option<Stats>, D::Error> {
+    let v = serde_json::Value::deserialize(d)?;
+    Ok(serde_json::from_value::<Stats>(v).ok().filter(|s| s.check("proprio").is_ok()))
 }
 
 /// Per-dimension statistics; `mask` false leaves a dimension as the model predicts it.
@@ -634,9 +640,6 @@ pub fn load(dir: &Path, opts: &LoadOptions, oft: bool) -> Result<OpenVla> {
     }
     for (name, st) in &cfg.norm_stats {
         st.action.check(&format!("{name}.action")).map_err(|r| PolicyError::checkpoint(&stats_origin, r))?;
-        if let Some(p) = &st.proprio {
-            p.check(&format!("{name}.proprio")).map_err(|r| PolicyError::checkpoint(&stats_origin, r))?;
-        }
     }
     if !cfg.image_resize_strategy.is_empty() && cfg.image_resize_strategy != "resize-naive" {
         return Err(PolicyError::checkpoint(
@@ -1229,6 +1232,20 @@ mod tests {
         // Ids outside the action range saturate to the end bins.
         assert_eq!(t.decode(100), t.decode(31745));
         assert_eq!(t.decode(32050), t.decode(31999));
+    }
+
+    #[test]
+    fn malformed_proprio_statistics_are_ignored() {
+        let st: DatasetStats = serde_json::from_str(
+            r#"{"action": {"q01": [0.0], "q99": [1.0]}, "proprio": {"mean": [0.0], "q01": [], "q99": []}}"#,
+        )
+        .unwrap();
+        assert!(st.proprio.is_none());
+        let st: DatasetStats = serde_json::from_str(
+            r#"{"action": {"q01": [0.0], "q99": [1.0]}, "proprio": {"q01": [0.0], "q99": [2.0]}}"#,
+        )
+        .unwrap();
+        assert_eq!(st.proprio.map(|p| p.dim()), Some(1));
     }
 
     #[test]
