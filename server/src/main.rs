@@ -2,6 +2,7 @@
 
 use clap::{Parser, Subcommand};
 
+mod convert;
 mod predict;
 
 /// The a4a inference server.
@@ -16,6 +17,8 @@ struct Cli {
 enum Command {
     /// Run a model on a safetensors batch of LeRobot-named inputs and write the outputs.
     Predict(predict::PredictArgs),
+    /// Convert an Octo checkpoint directory (Flax msgpack) to one with model.safetensors.
+    Convert(convert::ConvertArgs),
 }
 
 fn main() -> anyhow::Result<()> {
@@ -25,5 +28,6 @@ fn main() -> anyhow::Result<()> {
         .init();
     match Cli::parse().command {
         Command::Predict(args) => predict::run(args),
+        Command::Convert(args) => convert::run(args),
     }
 }

@@ -2,7 +2,8 @@
 //! [`Policy`], loaded from the directory as published: `config.json`,
 //! `dataset_statistics.json`, `<step>/default/checkpoint` (Flax msgpack, read by `flax.rs`) and a
 //! T5 `tokenizer.json` (Octo itself downloads t5-base's; place it in the directory or pass
-//! `LoadOptions::tokenizer`).
+//! `LoadOptions::tokenizer`). A `model.safetensors` written by `a4a-server convert` (same keys)
+//! is used instead of the msgpack when present.
 //!
 //! - **History.** The window of W frames (2 for Octo 1.5) arrives in the request: the current
 //!   frame in `Observation::images`, up to W−1 earlier frames in `Observation::history`, oldest
@@ -363,8 +364,15 @@ pub struct OctoPolicy {
 pub fn load(dir: &Path, opts: &LoadOptions) -> Result<OctoPolicy> {
     let config_path = dir.join("config.json");
     let settings = DirConfig::read(&config_path)?.settings(&config_path)?;
-    let ckpt = crate::flax::latest_checkpoint(dir)?;
-    let weights = crate::flax::weights(&ckpt, &opts.device)?;
+    // `a4a-server convert` output (same keys, mmap) or the published Flax msgpack.
+    let converted = dir.join("model.safetensors");
+    let (ckpt, weights) = if converted.is_file() {
+        (converted.clone(), Weights::open(std::slice::from_ref(&converted))?)
+    } else {
+        let ckpt = crate::flax::latest_checkpoint(dir)?;
+        let weights = crate::flax::weights(&ckpt, &opts.device)?;
+        (ckpt, weights)
+    };
     let model = build_model(&settings, &weights, &ckpt, &opts.device)?;
     let tokenizer_path = opts.tokenizer.clone().unwrap_or_else(|| dir.join("tokenizer.json"));
     let stats_path = dir.join("dataset_statistics.json");
