@@ -4,13 +4,16 @@
 //! Synchronous and free of any networking: the server drives [`Policy`] from one model thread
 //! per loaded model. See `docs/architecture.md` for how the pieces fit.
 
+pub mod affordance;
 pub mod batch_io;
 pub mod checkpoint;
 pub mod error;
 pub mod flax;
+pub mod geometry;
 pub mod nn;
 pub mod policies;
 pub mod policy;
+pub mod preprocess;
 pub mod sampling;
 
 pub use error::{PolicyError, Result};

@@ -4,6 +4,7 @@ use clap::{Parser, Subcommand};
 
 mod convert;
 mod predict;
+mod transfer;
 
 /// The a4a inference server.
 #[derive(Parser)]
@@ -19,6 +20,8 @@ enum Command {
     Predict(predict::PredictArgs),
     /// Convert an Octo checkpoint directory (Flax msgpack) to one with model.safetensors.
     Convert(convert::ConvertArgs),
+    /// Turn a stage-one (affordance) checkpoint into the stage-two initialisation, natively.
+    Transfer(transfer::TransferArgs),
 }
 
 fn main() -> anyhow::Result<()> {
@@ -29,5 +32,6 @@ fn main() -> anyhow::Result<()> {
     match Cli::parse().command {
         Command::Predict(args) => predict::run(args),
         Command::Convert(args) => convert::run(args),
+        Command::Transfer(args) => transfer::run(args),
     }
 }
