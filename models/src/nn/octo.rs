@@ -370,10 +370,65 @@ impl Module for Conv {
     }
 }
 
+/// Conv bias + GroupNorm + ReLU in one pass per group (NCHW, CPU): the three are ~12 candle
+/// passes over the largest activations of the stem.
+#[derive(Debug, Clone)]
+struct ConvBiasGroupNormRelu {
+    conv_bias: Vec<f32>,
+    scale: Vec<f32>,
+    bias: Vec<f32>,
+    groups: usize,
+}
+
+impl candle_core::CustomOp1 for ConvBiasGroupNormRelu {
+    fn name(&self) -> &'static str {
+        "octo-conv-bias-group-norm-relu"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s: &candle_core::CpuStorage,
+        l: &candle_core::Layout,
+    ) -> Result<(candle_core::CpuStorage, candle_core::Shape)> {
+        let src = cpu_f32(s, l, self.name())?;
+        let (_, c, h, w) = l.shape().dims4()?;
+        if c != self.scale.len() || c % self.groups != 0 {
+            candle_core::bail!("{}: {c} channels for {} groups of {}", self.name(), self.groups, self.scale.len());
+        }
+        let per = c / self.groups;
+        let plane = h * w;
+        let mut out = src.to_vec();
+        par_rows(&mut out, per * plane, |r, block| {
+            let c0 = (r % self.groups) * per;
+            let (mut sum, mut sq) = (0f64, 0f64);
+            for (k, ch) in block.chunks_mut(plane).enumerate() {
+                let b = self.conv_bias[c0 + k];
+                for v in ch.iter_mut() {
+                    *v += b;
+                    sum += f64::from(*v);
+                    sq += f64::from(*v) * f64::from(*v);
+                }
+            }
+            let n = (per * plane) as f64;
+            let mean = sum / n;
+            let var = (sq / n - mean * mean).max(0.0);
+            let rstd = (1.0 / (var + NORM_EPS).sqrt()) as f32;
+            let mean = mean as f32;
+            for (k, ch) in block.chunks_mut(plane).enumerate() {
+                let (g, b) = (self.scale[c0 + k] * rstd, self.bias[c0 + k]);
+                for v in ch.iter_mut() {
+                    *v = ((*v - mean) * g + b).max(0.0);
+                }
+            }
+        });
+        Ok((candle_core::CpuStorage::F32(out), l.shape().clone()))
+    }
+}
+
 /// `SmallStem`: [StdConv → GroupNorm → ReLU]×n, then a patch-embedding conv.
 #[derive(Debug, Clone)]
 struct SmallStem {
-    convs: Vec<(Conv, candle_nn::GroupNorm)>,
+    convs: Vec<(Conv, candle_nn::GroupNorm, ConvBiasGroupNormRelu)>,
     embedding: Conv,
 }
 
@@ -392,9 +447,15 @@ impl SmallStem {
                 vb.pp(format!("StdConv_{i}")),
             )?;
             let gn = vb.pp(format!("GroupNorm_{i}"));
-            let norm =
-                candle_nn::GroupNorm::new(gn.get(f, "scale")?, gn.get(f, "bias")?, f, GROUP_NORM_GROUPS, NORM_EPS)?;
-            convs.push((conv, norm));
+            let (scale, bias) = (gn.get(f, "scale")?, gn.get(f, "bias")?);
+            let fused = ConvBiasGroupNormRelu {
+                conv_bias: conv.bias.to_dtype(DType::F32)?.to_vec1()?,
+                scale: scale.to_dtype(DType::F32)?.to_vec1()?,
+                bias: bias.to_dtype(DType::F32)?.to_vec1()?,
+                groups: GROUP_NORM_GROUPS,
+            };
+            let norm = candle_nn::GroupNorm::new(scale, bias, f, GROUP_NORM_GROUPS, NORM_EPS)?;
+            convs.push((conv, norm, fused));
             c = f;
         }
         let p = cfg.patch_size / 16;
@@ -405,8 +466,13 @@ impl SmallStem {
     /// (N, C, H, W) pixels in [-1, 1] → (N, h·w, num_features), tokens row-major over (h, w).
     fn forward(&self, xs: &Tensor) -> Result<Tensor> {
         let mut xs = xs.clone();
-        for (conv, norm) in &self.convs {
-            xs = norm.forward(&conv.forward(&xs)?)?.relu()?;
+        for (conv, norm, fused) in &self.convs {
+            xs = if xs.device().is_cpu() && xs.dtype() == DType::F32 {
+                let ys = xs.conv2d(&conv.weight, conv.padding, conv.stride, 1, 1)?;
+                ys.contiguous()?.apply_op1_no_bwd(fused)?
+            } else {
+                norm.forward(&conv.forward(&xs)?)?.relu()?
+            };
         }
         let xs = self.embedding.forward(&xs)?;
         let (n, c, h, w) = xs.dims4()?;
@@ -482,22 +548,31 @@ impl EncoderBlock {
         })
     }
 
-    /// `bias`: (B, 1, L, L), 0 where attention is allowed and f32::MIN where it is not.
-    fn forward(&self, xs: &Tensor, bias: &Tensor) -> Result<Tensor> {
+    /// `keep`: (B, 1, L, L) u8 attention mask. With `rows`, only those query rows are computed
+    /// (keys and values still span the sequence) and (B, rows, D) comes back.
+    fn forward(&self, xs: &Tensor, keep: &Tensor, rows: Option<&Tensor>) -> Result<Tensor> {
         let (b_sz, seq_len, d) = xs.dims3()?;
         let y = self.ln0.forward(xs)?;
         let qkv = y.reshape((b_sz * seq_len, d))?.matmul(&self.qkv)?.broadcast_add(&self.qkv_bias)?;
         let qkv = qkv.reshape((b_sz, seq_len, 3, self.num_heads, self.head_dim))?.permute((2, 0, 3, 1, 4))?;
+        let (q, keep, residual) = match rows {
+            None => (qkv.i(0)?.contiguous()?, keep.clone(), xs.clone()),
+            Some(r) => (
+                qkv.i(0)?.contiguous()?.index_select(r, 2)?,
+                keep.index_select(r, 2)?,
+                xs.contiguous()?.index_select(r, 1)?,
+            ),
+        };
+        let n = q.dim(2)?;
         // flax MultiHeadDotProductAttention scales q by 1/sqrt(head_dim) before the dot.
-        let q = (qkv.i(0)?.contiguous()? / (self.head_dim as f64).sqrt())?;
+        let q = (q / (self.head_dim as f64).sqrt())?;
         let k = qkv.i(1)?.contiguous()?;
         let v = qkv.i(2)?.contiguous()?;
-        let logits = q.matmul(&k.t()?)?.broadcast_add(bias)?;
-        let w = candle_nn::ops::softmax_last_dim(&logits)?;
-        let o = w.matmul(&v)?.transpose(1, 2)?.reshape((b_sz * seq_len, self.num_heads * self.head_dim))?;
-        let o = o.matmul(&self.out_kernel)?.broadcast_add(&self.out_bias)?.reshape((b_sz, seq_len, d))?;
-        let xs = (xs + o)?;
-        let y = self.mlp1.forward(&self.mlp0.forward(&self.ln1.forward(&xs)?)?.gelu()?)?;
+        let w = masked_softmax(&q.matmul(&k.t()?)?, &keep)?;
+        let o = w.matmul(&v)?.transpose(1, 2)?.reshape((b_sz * n, self.num_heads * self.head_dim))?;
+        let o = o.matmul(&self.out_kernel)?.broadcast_add(&self.out_bias)?.reshape((b_sz, n, d))?;
+        let xs = (residual + o)?;
+        let y = self.mlp1.forward(&gelu(&self.mlp0.forward(&self.ln1.forward(&xs)?)?)?)?;
         xs + y
     }
 }
@@ -581,6 +656,128 @@ pub fn cosine_betas(steps: usize) -> Vec<f32> {
     let ac0 = ac[0];
     let ac: Vec<f32> = ac.iter().map(|a| a / ac0).collect();
     (0..steps).map(|i| (1.0 - ac[i + 1] / ac[i]).clamp(0.0, MAX_BETA)).collect()
+}
+
+// ---------------------------------------------------------------------------------------------
+// Fused CPU kernels: candle runs gelu and masked softmax as several passes (and tanh through
+// expm1); at Octo's sizes these passes cost as much as the matmuls.
+
+/// Runs `f(row_index, row)` over the rows of `data` on all cores.
+fn par_rows(data: &mut [f32], row: usize, f: impl Fn(usize, &mut [f32]) + Sync) {
+    let rows = data.len() / row.max(1);
+    let threads = std::thread::available_parallelism().map_or(1, |n| n.get()).min(rows.max(1));
+    let per = rows.div_ceil(threads).max(1);
+    std::thread::scope(|s| {
+        for (c, chunk) in data.chunks_mut(per * row).enumerate() {
+            let f = &f;
+            s.spawn(move || {
+                for (k, r) in chunk.chunks_mut(row).enumerate() {
+                    f(c * per + k, r);
+                }
+            });
+        }
+    });
+}
+
+fn cpu_f32<'a>(s: &'a candle_core::CpuStorage, l: &candle_core::Layout, op: &str) -> Result<&'a [f32]> {
+    match (s, l.contiguous_offsets()) {
+        (candle_core::CpuStorage::F32(v), Some((a, b))) => Ok(&v[a..b]),
+        _ => candle_core::bail!("{op}: needs a contiguous f32 tensor"),
+    }
+}
+
+/// GELU, tanh form: `0.5x(1 + tanh(z)) = x·sigmoid(2z)`, z = √(2/π)(x + 0.044715x³).
+struct GeluTanh;
+
+impl candle_core::CustomOp1 for GeluTanh {
+    fn name(&self) -> &'static str {
+        "octo-gelu-tanh"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s: &candle_core::CpuStorage,
+        l: &candle_core::Layout,
+    ) -> Result<(candle_core::CpuStorage, candle_core::Shape)> {
+        const TWO_SQRT_2_OVER_PI: f32 = 2.0 * std::f32::consts::FRAC_2_SQRT_PI * std::f32::consts::FRAC_1_SQRT_2;
+        let src = cpu_f32(s, l, self.name())?;
+        let mut out = src.to_vec();
+        let row = out.len().div_ceil(64).max(1);
+        par_rows(&mut out, row, |_, r| {
+            for v in r.iter_mut() {
+                let x = *v;
+                *v = x / (1.0 + (-TWO_SQRT_2_OVER_PI * (x + 0.044_715 * x * x * x)).exp());
+            }
+        });
+        Ok((candle_core::CpuStorage::F32(out), l.shape().clone()))
+    }
+}
+
+fn gelu(xs: &Tensor) -> Result<Tensor> {
+    if xs.device().is_cpu() && xs.dtype() == DType::F32 {
+        xs.contiguous()?.apply_op1_no_bwd(&GeluTanh)
+    } else {
+        xs.gelu()
+    }
+}
+
+/// `softmax(where(keep, logits, f32::MIN))` over the last dim (flax's masked attention), with
+/// logits (B, H, Lq, Lk) and keep (B, 1, Lq, Lk) u8.
+struct MaskedSoftmax;
+
+impl candle_core::CustomOp2 for MaskedSoftmax {
+    fn name(&self) -> &'static str {
+        "octo-masked-softmax"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &candle_core::CpuStorage,
+        l1: &candle_core::Layout,
+        s2: &candle_core::CpuStorage,
+        l2: &candle_core::Layout,
+    ) -> Result<(candle_core::CpuStorage, candle_core::Shape)> {
+        let logits = cpu_f32(s1, l1, self.name())?;
+        let keep = match (s2, l2.contiguous_offsets()) {
+            (candle_core::CpuStorage::U8(v), Some((a, b))) => &v[a..b],
+            _ => candle_core::bail!("{}: keep must be a contiguous u8 tensor", self.name()),
+        };
+        let (b_sz, heads, lq, lk) = l1.shape().dims4()?;
+        if l2.shape().dims() != [b_sz, 1, lq, lk] {
+            candle_core::bail!("{}: keep {:?} for logits {:?}", self.name(), l2.shape(), l1.shape());
+        }
+        let mut out = logits.to_vec();
+        par_rows(&mut out, lk, |r, row| {
+            let (b, q) = (r / (heads * lq), r % lq);
+            let k = &keep[(b * lq + q) * lk..(b * lq + q + 1) * lk];
+            let max = row.iter().zip(k).filter(|(_, k)| **k != 0).map(|(x, _)| *x).fold(f32::NEG_INFINITY, f32::max);
+            if max == f32::NEG_INFINITY {
+                // Every key masked: flax's softmax over equal f32::MIN logits is uniform.
+                row.fill(1.0 / lk as f32);
+                return;
+            }
+            let mut sum = 0.0f32;
+            for (x, k) in row.iter_mut().zip(k) {
+                *x = if *k != 0 { (*x - max).exp() } else { 0.0 };
+                sum += *x;
+            }
+            for x in row.iter_mut() {
+                *x /= sum;
+            }
+        });
+        Ok((candle_core::CpuStorage::F32(out), l1.shape().clone()))
+    }
+}
+
+/// Attention weights from logits and the keep mask.
+fn masked_softmax(logits: &Tensor, keep: &Tensor) -> Result<Tensor> {
+    if logits.device().is_cpu() && logits.dtype() == DType::F32 {
+        logits.contiguous()?.apply_op2_no_bwd(&keep.contiguous()?, &MaskedSoftmax)
+    } else {
+        let neg = Tensor::full(f32::MIN, logits.shape(), logits.device())?.to_dtype(logits.dtype())?;
+        let masked = keep.broadcast_as(logits.shape())?.where_cond(logits, &neg)?;
+        candle_nn::ops::softmax_last_dim(&masked)
+    }
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -895,18 +1092,20 @@ impl OctoModel {
         }
         let rules = Tensor::from_vec(rules.into_iter().map(u8::from).collect::<Vec<_>>(), (1, total, total), &dev)?;
         let mask = rules.broadcast_mul(&key_mask.unsqueeze(1)?)?;
-        let zeros = Tensor::zeros((b_sz, 1, total, total), DType::F32, &dev)?;
-        let neg = Tensor::full(f32::MIN, (b_sz, 1, total, total), &dev)?;
-        let bias = mask.unsqueeze(1)?.where_cond(&zeros, &neg)?;
-
-        let mut xs = xs;
-        for block in &self.blocks {
-            xs = block.forward(&xs, &bias)?;
-        }
-        let xs = self.encoder_norm.forward(&xs)?;
+        let keep = mask.unsqueeze(1)?.contiguous()?;
         let (start, n) = head_readout.ok_or_else(|| candle_core::Error::Msg("octo: head readout missing".into()))?;
-        let steps = xs.narrow(1, n_text, window * per_step)?.reshape((b_sz, window, per_step, d))?;
-        let readout = steps.narrow(2, start, n)?.mean(2)?;
+        // The head reads only the readout tokens: the last block computes just their rows.
+        let rows: Vec<u32> =
+            (0..window).flat_map(|t| (0..n).map(move |j| (n_text + t * per_step + start + j) as u32)).collect();
+        let rows = Tensor::from_vec(rows, window * n, &dev)?;
+        let mut xs = xs;
+        for (i, block) in self.blocks.iter().enumerate() {
+            xs = block.forward(&xs, &keep, (i + 1 == self.blocks.len()).then_some(&rows))?;
+        }
+        if self.blocks.is_empty() {
+            xs = xs.index_select(&rows, 1)?;
+        }
+        let readout = self.encoder_norm.forward(&xs)?.reshape((b_sz, window, n, d))?.mean(2)?;
         Ok(TransformerOutput { readout, attention_mask: mask })
     }
 
