@@ -39,6 +39,17 @@ fn call(policy: &OctoPolicy, reqs: &[Request]) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// CPU seconds this process has used (all threads), from /proc/self/stat; 0 elsewhere.
+fn cpu_seconds() -> f64 {
+    const TICKS_PER_SECOND: f64 = 100.0;
+    let stat = std::fs::read_to_string("/proc/self/stat").unwrap_or_default();
+    // After the parenthesised command name come fields 3.. of proc(5): utime is 14, stime 15.
+    let rest = stat.rsplit_once(')').map_or("", |(_, r)| r);
+    let f: Vec<&str> = rest.split_whitespace().collect();
+    let field = |n: usize| f.get(n - 3).and_then(|x| x.parse::<f64>().ok()).unwrap_or(0.0);
+    (field(14) + field(15)) / TICKS_PER_SECOND
+}
+
 fn main() -> anyhow::Result<()> {
     let mut args = std::env::args().skip(1);
     let dir = PathBuf::from(args.next().context("usage: octo_bench DIR [ITERS] [BATCH...]")?);
@@ -53,16 +64,18 @@ fn main() -> anyhow::Result<()> {
             policy = policy.with_cache_capacity(if cached { octo::INSTRUCTION_CACHE_CAPACITY } else { 0 });
             let reqs = requests(&policy, batch);
             call(&policy, &reqs)?;
-            let t = Instant::now();
+            let (t, cpu) = (Instant::now(), cpu_seconds());
             for _ in 0..iters {
                 call(&policy, &reqs)?;
             }
             let secs = t.elapsed().as_secs_f64() / iters as f64;
+            let cpu = (cpu_seconds() - cpu) / iters as f64;
             println!(
-                "{{\"impl\": \"a4a\", \"batch\": {batch}, \"t5\": \"{}\", \"iters\": {iters}, \"ms_per_call\": {:.1}, \"calls_per_s\": {:.3}}}",
+                "{{\"impl\": \"a4a\", \"batch\": {batch}, \"t5\": \"{}\", \"iters\": {iters}, \"ms_per_call\": {:.1}, \"calls_per_s\": {:.3}, \"cpu_ms_per_call\": {:.0}}}",
                 if cached { "cached" } else { "uncached" },
                 secs * 1e3,
-                1.0 / secs
+                1.0 / secs,
+                cpu * 1e3
             );
         }
     }

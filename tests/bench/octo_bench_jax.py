@@ -80,12 +80,14 @@ def main():
             jax.block_until_ready(sample_actions(params, obs, t, key))
             compile_s = time.perf_counter() - t0
             jax.block_until_ready(sample_actions(params, obs, t, key))
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             for i in range(args.iters):
                 jax.block_until_ready(sample_actions(params, obs, t, jax.random.PRNGKey(i)))
             secs = (time.perf_counter() - t0) / args.iters
+            cpu = (time.process_time() - c0) / args.iters
             print(json.dumps({"impl": "jax", "batch": batch, "t5": mode, "iters": args.iters,
                               "ms_per_call": round(secs * 1e3, 1), "calls_per_s": round(1 / secs, 3),
+                              "cpu_ms_per_call": round(cpu * 1e3),
                               "first_call_s": round(compile_s, 1)}), flush=True)
 
 
