@@ -6,6 +6,10 @@
 //!
 //! Parameters are read in the Flax layout of the released checkpoints (`flax.rs`): Dense kernels
 //! `(in, out)`, conv kernels HWIO, attention kernels `(D, heads, head_dim)`.
+//!
+//! Stage one (A4A affordance, `docs/model-formats.md`): [`OctoConfig::with_points`] adds the
+//! `obs_points` observation group (one point-state token per window step, valid at the current
+//! step only) and replaces the action head by `heads_points` over `[H, N·3]` residuals.
 
 use std::collections::BTreeMap;
 
@@ -148,6 +152,9 @@ pub struct HeadConfig {
     pub diffusion_steps: usize,
 }
 
+/// Name of the stage-one point-state observation tokenizer (its group is `obs_points`).
+pub const POINTS_TOKENIZER: &str = "points";
+
 /// Everything the network needs, checked against what this port implements.
 #[derive(Debug, Clone, PartialEq)]
 pub struct OctoConfig {
@@ -171,11 +178,25 @@ pub struct OctoConfig {
     pub repeat_task_tokens: bool,
     /// Group assignment of `BlockTransformer._get_position` (`side="right"` when true).
     pub use_correct_attention: bool,
-    /// The action head.
+    /// The action head (stage one: the residual head).
     pub head: HeadConfig,
+    /// Stage one: values of the point state fed to `obs_points_projection`.
+    pub points: Option<usize>,
 }
 
 impl OctoConfig {
+    /// The stage-one network: the `obs_points` group over `point_state_len` inputs, and the head
+    /// `heads_points` with the native head's settings over `horizon` steps of `residual_dim`.
+    pub fn with_points(&self, point_state_len: usize, horizon: usize, residual_dim: usize) -> Self {
+        let head = HeadConfig {
+            name: POINTS_TOKENIZER.into(),
+            action_horizon: horizon,
+            action_dim: residual_dim,
+            ..self.head.clone()
+        };
+        OctoConfig { points: Some(point_state_len), head, ..self.clone() }
+    }
+
     /// Resolves the `model` block; errors say which setting this port does not implement.
     pub fn from_model(m: &ModelConfig) -> std::result::Result<Self, String> {
         if m.transformer_kwargs.add_position_embedding {
@@ -293,6 +314,7 @@ impl OctoConfig {
             repeat_task_tokens: m.repeat_task_tokens,
             use_correct_attention: m.use_correct_attention,
             head,
+            points: None,
         })
     }
 }
@@ -633,10 +655,8 @@ pub fn groups(cfg: &OctoConfig, image_tokens: &[Option<usize>], text_tokens: usi
     let obs_rules = vec![("task_*".to_string(), Rule::Causal), ("obs_*".to_string(), Rule::Causal)];
     let lang_group = format!("task_{}", cfg.language);
     let mut out = vec![Group { name: lang_group.clone(), tokens: text_tokens, prefix: true, rules: task_rules }];
-    for (tok, n) in cfg.image_tokenizers.iter().zip(image_tokens) {
-        if let Some(n) = n {
-            out.push(Group { name: format!("obs_{}", tok.name), tokens: *n, prefix: false, rules: obs_rules.clone() });
-        }
+    for (name, n) in observation_groups(cfg, image_tokens) {
+        out.push(Group { name: format!("obs_{name}"), tokens: n, prefix: false, rules: obs_rules.clone() });
     }
     if cfg.repeat_task_tokens {
         out.push(Group {
@@ -652,6 +672,18 @@ pub fn groups(cfg: &OctoConfig, image_tokens: &[Option<usize>], text_tokens: usi
         rules.push((g.clone(), Rule::Causal));
         out.push(Group { name: g, tokens: *n, prefix: false, rules });
     }
+    out
+}
+
+/// Observation tokenizers in Flax's (sorted-name) order with their tokens per timestep: the
+/// present image tokenizers and, at stage one, the one-token `points` group.
+fn observation_groups(cfg: &OctoConfig, image_tokens: &[Option<usize>]) -> Vec<(String, usize)> {
+    let mut out: Vec<(String, usize)> =
+        cfg.image_tokenizers.iter().zip(image_tokens).filter_map(|(t, n)| n.map(|n| (t.name.clone(), n))).collect();
+    if cfg.points.is_some() {
+        out.push((POINTS_TOKENIZER.to_string(), 1));
+    }
+    out.sort_by(|a, b| a.0.cmp(&b.0));
     out
 }
 
@@ -715,6 +747,8 @@ pub struct OctoInputs {
     pub text_hidden: Tensor,
     /// (B,) u8: whether the instruction counts (false for goal-only tasks).
     pub text_mask: Tensor,
+    /// Stage one: (B, N·(3C+1)) point state of the current step.
+    pub points: Option<Tensor>,
 }
 
 /// Transformer outputs the head needs, with the diagnostics parity tests compare.
@@ -739,6 +773,8 @@ pub struct OctoModel {
     encoder_norm: candle_nn::LayerNorm,
     score: ScoreNetwork,
     text_tokens: usize,
+    /// Stage one: `obs_points_projection` and `obs_points_pos_embedding`.
+    points: Option<(Dense, Tensor)>,
 }
 
 impl OctoModel {
@@ -780,6 +816,14 @@ impl OctoModel {
             .iter()
             .map(|(name, n)| ot.get((1, cfg.max_horizon, *n, d), &format!("readout_{name}_pos_embedding")))
             .collect::<Result<_>>()?;
+        let points = match cfg.points {
+            Some(n) => {
+                let group = format!("obs_{POINTS_TOKENIZER}");
+                let projection = Dense::new(n, d, ot.pp(format!("{group}_projection")))?;
+                Some((projection, ot.get((1, cfg.max_horizon, 1, d), &format!("{group}_pos_embedding"))?))
+            }
+            None => None,
+        };
         let tr = ot.pp("BlockTransformer_0").pp("Transformer_0");
         let blocks = (0..cfg.num_layers)
             .map(|i| EncoderBlock::new(cfg, tr.pp(format!("encoderblock_{i}"))))
@@ -795,6 +839,7 @@ impl OctoModel {
             encoder_norm: layer_norm(d, tr.pp("encoder_norm"))?,
             score: ScoreNetwork::new(&cfg.head, d, vb.pp(format!("heads_{}", cfg.head.name)).pp("diffusion_model"))?,
             text_tokens,
+            points,
         })
     }
 
@@ -843,9 +888,9 @@ impl OctoModel {
         let text_mask =
             inp.text_mask.to_dtype(DType::U8)?.reshape((b_sz, 1))?.broadcast_as((b_sz, n_text))?.contiguous()?;
 
-        // Timestep groups: (B, W, n, D) tokens and (B, W, n) masks.
-        let mut step_tokens: Vec<Tensor> = Vec::new();
-        let mut step_masks: Vec<Tensor> = Vec::new();
+        // Timestep groups: (B, W, n, D) tokens and (B, W, n) masks, observation groups in Flax's
+        // sorted-name order.
+        let mut obs: Vec<(String, Tensor, Tensor)> = Vec::new();
         let mut present = Vec::new();
         for (i, tok) in self.image_tokenizers.iter().enumerate() {
             let Some(pixels) = &inp.images[i] else {
@@ -861,9 +906,23 @@ impl OctoModel {
                 None => Tensor::ones((b_sz, window), DType::U8, &dev)?,
             };
             let m = (tsm.clone() * cam)?.unsqueeze(2)?.broadcast_as((b_sz, window, tok.tokens))?.contiguous()?;
-            step_tokens.push(x);
-            step_masks.push(m);
+            obs.push((self.cfg.image_tokenizers[i].name.clone(), x, m));
         }
+        if let Some((projection, pos)) = &self.points {
+            let state = inp.points.as_ref().ok_or_else(|| candle_core::Error::Msg("octo: no point state".into()))?;
+            let n = state.dim(1)?;
+            // The query describes the current step: earlier steps get a zero state, masked out.
+            let earlier = Tensor::zeros((b_sz, window - 1, n), DType::F32, &dev)?;
+            let seq = Tensor::cat(&[&earlier, &state.unsqueeze(1)?], 1)?.unsqueeze(2)?;
+            let x = projection.forward(&seq)?.broadcast_add(&pos.narrow(1, 0, window)?)?;
+            let last: Vec<u8> = (0..window).map(|w| u8::from(w + 1 == window)).collect();
+            let last = Tensor::from_vec(last, (1, window), &dev)?.broadcast_as((b_sz, window))?;
+            let m = (tsm.clone() * last)?.unsqueeze(2)?.contiguous()?;
+            obs.push((POINTS_TOKENIZER.to_string(), x, m));
+        }
+        obs.sort_by(|a, b| a.0.cmp(&b.0));
+        let (mut step_tokens, mut step_masks): (Vec<Tensor>, Vec<Tensor>) =
+            obs.into_iter().map(|(_, x, m)| (x, m)).unzip();
         if self.cfg.repeat_task_tokens {
             step_tokens.push(text.unsqueeze(1)?.broadcast_as((b_sz, window, n_text, d))?.contiguous()?);
             step_masks.push(text_mask.unsqueeze(1)?.broadcast_as((b_sz, window, n_text))?.contiguous()?);

@@ -19,6 +19,9 @@
 //!   bounded LRU owned by the policy, looked up on the model thread in `forward`, where the
 //!   encoder runs batched over the misses. The lock is held while misses are encoded, so even
 //!   concurrent forwards never encode one instruction twice; the model itself stays stateless.
+//! - **Stage one.** A config.json with an `a4a` block is a stage-one (affordance) checkpoint:
+//!   the point state enters as the `obs_points` token, `heads_points` denoises `[H, N·3]`
+//!   normalised residuals (noise `[steps + 1, H, N·3]`), and the output is point tracks.
 
 use std::collections::{BTreeMap, HashMap};
 use std::path::Path;
@@ -30,13 +33,14 @@ use serde::Deserialize;
 use serde_json::Value;
 use tokenizers::Tokenizer;
 
+use crate::affordance::{self, A4aConfig};
 use crate::checkpoint::{Weights, read_json};
 use crate::error::{PolicyError, Result};
 use crate::nn::octo::{ModelConfig, ModuleSpec, OctoConfig, OctoInputs, OctoModel, stem_pixels};
 use crate::policies::LoadOptions;
 use crate::policy::{
-    ActionChunk, BatchKey, CameraSpec, Event, EventSink, Family, Image, Instruction, Output, Pixels, Policy,
-    PolicySpec, Prepared, Request, Stage,
+    ActionChunk, BatchKey, CameraSpec, Event, EventSink, Family, Image, Instruction, Output, Pixels, PointQuery,
+    Policy, PolicySpec, Prepared, Request, Stage,
 };
 
 /// Observation window when config.json does not say (Octo 1.5 was trained with 2).
@@ -330,6 +334,8 @@ struct Job {
     noise: Vec<f32>,
     steps: usize,
     stats: Option<Arc<ActionStats>>,
+    /// Stage one: the query and its point state.
+    points: Option<(PointQuery, Vec<f32>)>,
 }
 
 /// Per-batch diagnostics parity tests compare with the reference.
@@ -356,20 +362,29 @@ pub struct OctoPolicy {
     stats: BTreeMap<String, Arc<ActionStats>>,
     spec: PolicySpec,
     cache: InstructionCache,
+    /// Stage one: the `a4a` block.
+    a4a: Option<A4aConfig>,
     device: Device,
 }
 
 /// Loads an Octo checkpoint directory.
 pub fn load(dir: &Path, opts: &LoadOptions) -> Result<OctoPolicy> {
     let config_path = dir.join("config.json");
-    let settings = DirConfig::read(&config_path)?.settings(&config_path)?;
+    let mut settings = DirConfig::read(&config_path)?.settings(&config_path)?;
+    let a4a = A4aConfig::read(&config_path)?;
+    if let Some(block) = &a4a {
+        settings.model = settings.model.with_points(block.point_state_len(), block.horizon, block.residual_dim());
+    }
     let ckpt = crate::flax::latest_checkpoint(dir)?;
     let weights = crate::flax::weights(&ckpt, &opts.device)?;
     let model = build_model(&settings, &weights, &ckpt, &opts.device)?;
     let tokenizer_path = opts.tokenizer.clone().unwrap_or_else(|| dir.join("tokenizer.json"));
     let stats_path = dir.join("dataset_statistics.json");
     let stats = if stats_path.is_file() { read_statistics(&stats_path)? } else { BTreeMap::new() };
-    OctoPolicy::new(model, settings, &tokenizer_path, stats, opts.unnorm_key.clone(), &opts.device)
+    match a4a {
+        Some(block) => OctoPolicy::new_stage_one(model, settings, &tokenizer_path, block, &opts.device),
+        None => OctoPolicy::new(model, settings, &tokenizer_path, stats, opts.unnorm_key.clone(), &opts.device),
+    }
 }
 
 /// Builds the network from `weights` and checks that every parameter was used.
@@ -479,8 +494,29 @@ impl OctoPolicy {
             stats,
             spec,
             cache: InstructionCache::new(INSTRUCTION_CACHE_CAPACITY),
+            a4a: None,
             device: device.clone(),
         })
+    }
+
+    /// A stage-one (affordance) policy: `settings.model` is the [`OctoConfig::with_points`]
+    /// network; the robot's action statistics play no part.
+    pub fn new_stage_one(
+        model: OctoModel,
+        settings: Settings,
+        tokenizer_path: &Path,
+        a4a: A4aConfig,
+        device: &Device,
+    ) -> Result<Self> {
+        let mut policy = Self::new(model, settings, tokenizer_path, BTreeMap::new(), None, device)?;
+        let spec = &mut policy.spec;
+        spec.stage = Stage::Affordance;
+        spec.action_dim = 0;
+        spec.chunk_size = 0;
+        spec.affordance = Some(a4a.spec());
+        spec.normalized = true;
+        policy.a4a = Some(a4a);
+        Ok(policy)
     }
 
     /// Replaces the instruction cache (capacity 0 disables it).
@@ -563,12 +599,29 @@ impl OctoPolicy {
         })?;
         let text_hidden = Tensor::stack(&hidden, 0)?;
         let text_mask: Vec<u8> = jobs.iter().map(|j| u8::from(j.text_present)).collect();
+        let points = match &self.a4a {
+            Some(block) => {
+                let n = block.point_state_len();
+                let rows: Vec<f32> =
+                    jobs.iter()
+                        .map(|j| {
+                            j.points.as_ref().map(|(_, s)| s.as_slice()).ok_or_else(|| {
+                                PolicyError::Internal("a prepared stage-one job has no query points".into())
+                            })
+                        })
+                        .collect::<Result<Vec<_>>>()?
+                        .concat();
+                Some(Tensor::from_vec(rows, (b_sz, n), dev)?)
+            }
+            None => None,
+        };
         let inputs = OctoInputs {
             images,
             image_masks,
             timestep_pad_mask: Tensor::from_vec(tsm, (b_sz, w), dev)?,
             text_hidden: text_hidden.clone(),
             text_mask: Tensor::from_vec(text_mask, b_sz, dev)?,
+            points,
         };
         let out = self.model.transformer(&inputs)?;
         let emb = out.readout.i((.., w - 1))?.contiguous()?;
@@ -591,6 +644,10 @@ impl OctoPolicy {
 
         let mut outputs = Vec::with_capacity(b_sz);
         for (job, norm) in jobs.iter().zip(&normalized) {
+            if let (Some(block), Some((query, _))) = (&self.a4a, &job.points) {
+                outputs.push(Output::Tracks(affordance::decode_tracks(query, norm, &block.residual_stats)?));
+                continue;
+            }
             let (dim, values) = match &job.stats {
                 Some(s) => (
                     s.dim(),
@@ -722,7 +779,14 @@ impl Policy for OctoPolicy {
             }
         };
         let key = req.unnorm_key.clone().or_else(|| self.spec.default_unnorm_key.clone());
+        let points = match (&self.a4a, &req.points) {
+            (Some(block), Some(query)) => {
+                Some((query.clone(), affordance::encode_point_state(query, &block.point_stats)))
+            }
+            _ => None,
+        };
         let stats = match key {
+            _ if self.a4a.is_some() => None,
             Some(k) => Some(
                 self.stats
                     .get(&k)
@@ -760,6 +824,7 @@ impl Policy for OctoPolicy {
             noise,
             steps,
             stats,
+            points,
         };
         Ok(Prepared::new(BatchKey(vec![present, steps as u64]), job))
     }
