@@ -5,7 +5,10 @@ use std::sync::Arc;
 
 use tokio::runtime::Runtime;
 
-use crate::{ActionChunk, ClientError, ModelInfo, Observation, PredictOptions, Prediction, Result, StreamEvent};
+use crate::{
+    ActionChunk, Affordance, AffordanceOptions, ClientError, ModelInfo, Observation, PointQuery, PredictOptions,
+    Prediction, Result, StreamEvent,
+};
 
 /// A blocking client. Clones share the connection and the runtime.
 #[derive(Debug, Clone)]
@@ -46,6 +49,17 @@ impl Client {
     /// One action chunk with its timing, with per-request options.
     pub fn predict_with(&self, model: &str, observation: Observation, options: &PredictOptions) -> Result<Prediction> {
         self.runtime.block_on(self.inner.predict_with(model, observation, options))
+    }
+
+    /// Point tracks (and fitted motions) from a stage-one model.
+    pub fn predict_affordance(
+        &self,
+        model: &str,
+        observation: Observation,
+        query: PointQuery,
+        options: &AffordanceOptions,
+    ) -> Result<Affordance> {
+        self.runtime.block_on(self.inner.predict_affordance(model, observation, query, options))
     }
 
     /// The chunk step by step, as an iterator of events ending with [`StreamEvent::Done`].

@@ -14,7 +14,8 @@
 //! # Ok(()) }
 //! ```
 //!
-//! [`ActionQueue`] turns chunks into one action per control tick; [`blocking::Client`] wraps
+//! [`ActionQueue`] turns chunks into one action per control tick; [`Client::predict_affordance`]
+//! asks a stage-one model for point tracks and fitted rigid motions; [`blocking::Client`] wraps
 //! everything for callers without an async runtime.
 
 use std::collections::VecDeque;
@@ -25,9 +26,11 @@ use a4a_proto::v1 as pb;
 use a4a_proto::v1::policy_service_client::PolicyServiceClient;
 use tonic::transport::{Channel, Endpoint};
 
+mod affordance;
 pub mod blocking;
 
 pub use a4a_proto::v1::{ModelInfo, Timing};
+pub use affordance::{Affordance, AffordanceOptions, PointQuery, PointTracks, RigidMotion};
 
 /// Largest message the client sends or accepts (matches the server default).
 pub const MAX_MESSAGE_BYTES: usize = 64 << 20;
@@ -49,6 +52,9 @@ pub enum ClientError {
     /// The server's answer is not what the API promises.
     #[error("invalid response: {0}")]
     InvalidResponse(String),
+    /// The request cannot be built (checked before sending).
+    #[error("invalid request: {0}")]
+    InvalidRequest(String),
     /// Encoding an image failed.
     #[error("image: {0}")]
     Image(#[from] image::ImageError),
@@ -417,8 +423,9 @@ impl Client {
         Ok(PredictStream { inner, done: None, finished: false })
     }
 
-    /// Future point trajectories from a stage-one model.
-    pub async fn predict_affordance(&self, request: pb::AffordanceRequest) -> Result<pb::AffordanceResponse> {
+    /// `PredictAffordance` with a hand-built wire request (see
+    /// [`Client::predict_affordance`] for the typed call).
+    pub async fn predict_affordance_raw(&self, request: pb::AffordanceRequest) -> Result<pb::AffordanceResponse> {
         Ok(self.inner.clone().predict_affordance(request).await?.into_inner())
     }
 }

@@ -313,12 +313,7 @@ impl PolicyApi {
         let inner = &self.inner;
         let model = inner.model(call, &req.model)?;
         model.expect_stage(Stage::Affordance, "PredictAffordance")?;
-        let fit_options = if req.fit_rigid_motion {
-            fit::check_available()?;
-            Some(req.fit.unwrap_or_default())
-        } else {
-            None
-        };
+        let fit_options = if req.fit_rigid_motion { Some(fit::options(req.fit.as_ref())?) } else { None };
         let limits = inner.limits;
         let policy = Arc::clone(&model.policy);
         let build = move || api::affordance_request(req, policy.spec(), &limits);

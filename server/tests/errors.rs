@@ -218,7 +218,7 @@ async fn predict_on_an_affordance_model() {
 #[tokio::test]
 async fn predict_affordance_on_an_action_model() {
     let s = setup().await;
-    let r = s.client.predict_affordance(affordance_request("act", vec![0.0; 12])).await;
+    let r = s.client.predict_affordance_raw(affordance_request("act", vec![0.0; 12])).await;
     s.expect(r, Code::FailedPrecondition, "the model is a").await;
 }
 
@@ -227,24 +227,27 @@ async fn nan_in_the_query_points() {
     let s = setup().await;
     let mut xyz = vec![0.0; 12];
     xyz[7] = f32::NAN;
-    let r = s.client.predict_affordance(affordance_request("aff", xyz)).await;
+    let r = s.client.predict_affordance_raw(affordance_request("aff", xyz)).await;
     s.expect(r, Code::InvalidArgument, "query.xyz[7]").await;
 }
 
 #[tokio::test]
 async fn query_points_of_the_wrong_count() {
     let s = setup().await;
-    let r = s.client.predict_affordance(affordance_request("aff", vec![0.0; 9])).await;
+    let r = s.client.predict_affordance_raw(affordance_request("aff", vec![0.0; 9])).await;
     s.expect(r, Code::InvalidArgument, "query.xyz: 9 values, expected 12").await;
 }
 
 #[tokio::test]
-async fn rigid_motion_fitting_is_not_in_this_build() {
+async fn a_negative_inlier_threshold() {
     let s = setup().await;
-    let req = pb::AffordanceRequest { fit_rigid_motion: true, ..affordance_request("aff", vec![0.0; 12]) };
-    let r = s.client.predict_affordance(req).await;
-    s.expect(r, Code::FailedPrecondition, "fit_rigid_motion: rigid-motion fitting is not available in this build")
-        .await;
+    let req = pb::AffordanceRequest {
+        fit_rigid_motion: true,
+        fit: Some(pb::RigidFitOptions { robust: true, inlier_threshold: -0.01 }),
+        ..affordance_request("aff", vec![0.0; 12])
+    };
+    let r = s.client.predict_affordance_raw(req).await;
+    s.expect(r, Code::InvalidArgument, "fit.inlier_threshold").await;
 }
 
 #[tokio::test]
@@ -272,7 +275,7 @@ async fn predict_affordance_end_to_end() {
     let xyz: Vec<f32> = (0..12).map(|v| v as f32 * 0.1).collect();
     let resp = s
         .client
-        .predict_affordance(pb::AffordanceRequest { horizon: 2, ..affordance_request("aff", xyz) })
+        .predict_affordance_raw(pb::AffordanceRequest { horizon: 2, ..affordance_request("aff", xyz) })
         .await
         .unwrap();
     let tracks = resp.tracks.unwrap();
