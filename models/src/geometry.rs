@@ -32,8 +32,9 @@ pub const MIN_SPREAD: f64 = 1e-9;
 pub const DEFAULT_INLIER_THRESHOLD: f64 = 0.01;
 /// Default probability that at least one RANSAC sample is outlier-free.
 pub const DEFAULT_CONFIDENCE: f64 = 0.999;
-/// Default cap on RANSAC iterations.
-pub const DEFAULT_MAX_ITERATIONS: usize = 1000;
+/// Default cap on RANSAC iterations: at 99.9% confidence the adaptive count stays below it
+/// down to 26% inliers, and it bounds the time spent on tracks with no rigid structure.
+pub const DEFAULT_MAX_ITERATIONS: usize = 250;
 /// Refits on the inlier set until it stops changing, at most this often (local optimisation).
 const MAX_REFITS: usize = 8;
 
@@ -148,11 +149,22 @@ pub fn fit_rigid_robust(src: &[Point3<f64>], dst: &[Point3<f64>], valid: &[bool]
         iter += 1;
         let sample = sample_three(&mut rng, idx.len()).map(|k| idx[k]);
         let Some((r, t)) = minimal_fit(src, dst, sample) else { continue };
-        let (cost, count) = idx.iter().fold((0.0, 0usize), |(c, k), &i| {
+        let bound = best.as_ref().map_or(f64::INFINITY, |(c, ..)| *c);
+        let (mut cost, mut count) = (0.0, 0usize);
+        for &i in &idx {
             let r2 = (r * src[i].coords + t - dst[i].coords).norm_squared();
-            if r2 < tau2 { (c + r2, k + 1) } else { (c + tau2, k) }
-        });
-        if best.as_ref().is_none_or(|(c, ..)| cost < *c) {
+            if r2 < tau2 {
+                cost += r2;
+                count += 1;
+            } else {
+                cost += tau2;
+            }
+            // MSAC costs only grow: a hypothesis already worse than the best cannot win.
+            if cost >= bound {
+                break;
+            }
+        }
+        if cost < bound {
             best = Some((cost, count, r, t));
             let ratio = count as f64 / idx.len() as f64;
             needed = adaptive_iterations(ratio, opts.confidence).min(opts.max_iterations);
