@@ -5,6 +5,7 @@
 //! Shared tensors are copied byte for byte in their stored dtype, the point interfaces are
 //! dropped, the native state/action interfaces are initialised as the reference initialises
 //! them, and `config.json` loses its `a4a` block and nothing else. Other files are copied.
+//! π0/π0.5 (LeRobot safetensors), OpenVLA/OFT (Hugging Face shards) and Octo (Flax msgpack).
 
 use std::collections::{BTreeMap, HashMap};
 use std::io::Read;
@@ -34,6 +35,16 @@ const HF_WEIGHTS_STEM: &str = "model";
 const OPENVLA_POINT_PREFIX: &str = "point_projector.";
 /// OFT's stage-one component files.
 const OFT_POINT_FILES: [&str; 2] = ["point_projector--", "residual_head--"];
+/// Flax msgpack extension type of an ndarray leaf (`flax.serialization`).
+const FLAX_EXT_NDARRAY: i8 = 1;
+/// Octo's stage-one leaves under `octo_transformer`, and its stage-one head.
+const OCTO_POINT_LEAVES: [&str; 2] = ["obs_points_projection", "obs_points_pos_embedding"];
+const OCTO_POINT_HEAD: &str = "heads_points";
+/// Flax's `nn.initializers.normal(0.2)` of octo's learnable FourierFeatures.
+const FOURIER_INIT_STD: f32 = 0.2;
+/// `truncated_normal` cuts at ±2 standard normals; this is the std of what is left, which
+/// `variance_scaling` divides by (jax.nn.initializers).
+const TRUNCATED_STD: f64 = 0.879_625_661_034_239_8;
 
 /// Arguments of `a4a-server transfer`.
 #[derive(Args, Debug)]
@@ -83,11 +94,9 @@ pub fn transfer(from: &Path, to: &Path, seed: u64) -> anyhow::Result<Report> {
     let a4a = A4aConfig::from_config(&config, &config_path)?
         .ok_or_else(|| anyhow!("{}: no `{A4A_KEY}` block, so not a stage-one checkpoint", config_path.display()))?;
     let family = a4a_models::policies::detect(from)?;
-    if family == Family::Octo {
-        bail!("transfer of {family} checkpoints is not implemented yet");
-    }
     prepare_output(from, to)?;
     let report = match family {
+        Family::Octo => transfer_octo(from, to, seed)?,
         Family::Pi0 | Family::Pi05 => {
             let report = transfer_lerobot(from, to, &config, &a4a, family, seed)?;
             copy_tree(from, to, &|name| name == "config.json" || name == LEROBOT_WEIGHTS)?;
@@ -109,6 +118,187 @@ pub fn transfer(from: &Path, to: &Path, seed: u64) -> anyhow::Result<Report> {
     let text = serde_json::to_string_pretty(&config)?;
     std::fs::write(to.join("config.json"), text + "\n").with_context(|| format!("writing {}", to.display()))?;
     Ok(report)
+}
+
+/// Octo: the Flax msgpack tree without `obs_points_*` and `heads_points`, with `heads_action`
+/// initialised the way octo's modules initialise it (xavier-uniform outer Dense kernels,
+/// LeCun-normal block kernels, zero biases, unit LayerNorm scales, normal(0.2) Fourier kernel) for
+/// the native head of config.json. Other files, and the other files of the step directory, are
+/// copied.
+fn transfer_octo(from: &Path, to: &Path, seed: u64) -> anyhow::Result<Report> {
+    use a4a_models::policies::octo::DirConfig;
+    use rmpv::Value;
+
+    let config_path = from.join("config.json");
+    let settings = DirConfig::read(&config_path)?.settings(&config_path)?;
+    let head = &settings.model.head;
+    let ckpt = a4a_models::flax::latest_checkpoint(from)?;
+    let bytes = std::fs::read(&ckpt).with_context(|| format!("reading {}", ckpt.display()))?;
+    let root =
+        rmpv::decode::read_value(&mut bytes.as_slice()).with_context(|| format!("{}: not msgpack", ckpt.display()))?;
+    let Value::Map(entries) = root else { bail!("{}: the parameter tree is not a map", ckpt.display()) };
+    let key_is = |k: &Value, name: &str| k.as_str() == Some(name);
+    if !entries.iter().any(|(k, _)| key_is(k, OCTO_POINT_HEAD)) {
+        bail!("{}: no `{OCTO_POINT_HEAD}`, so not a stage-one Octo", ckpt.display());
+    }
+    let mut dropped = Vec::new();
+    let mut copied = 0;
+    let mut kept: Vec<(Value, Value)> = Vec::new();
+    for (k, v) in entries {
+        let name = k.as_str().unwrap_or_default().to_string();
+        if name == OCTO_POINT_HEAD || name == format!("heads_{}", head.name) {
+            dropped.push(name);
+            continue;
+        }
+        let v = match (name.as_str(), v) {
+            ("octo_transformer", Value::Map(children)) => {
+                let (gone, rest): (Vec<_>, Vec<_>) =
+                    children.into_iter().partition(|(c, _)| OCTO_POINT_LEAVES.iter().any(|p| key_is(c, p)));
+                dropped
+                    .extend(gone.iter().map(|(c, _)| format!("octo_transformer.{}", c.as_str().unwrap_or_default())));
+                copied += rest.len();
+                Value::Map(rest)
+            }
+            (_, v) => {
+                copied += 1;
+                v
+            }
+        };
+        kept.push((k, v));
+    }
+    if dropped.len() < 1 + OCTO_POINT_LEAVES.len() {
+        bail!("{}: the stage-one tree lacks some of {OCTO_POINT_LEAVES:?}", ckpt.display());
+    }
+
+    // The native head: ScoreActor(FourierFeatures, MLP((2t, t)), MLPResNet) of octo's diffusion.py.
+    let (t, h, d) = (head.time_dim, head.hidden_dim, settings.model.token_embedding_size);
+    let out = head.action_horizon * head.action_dim;
+    let mut init = HeadInit { seed, counter: 0, initialised: Vec::new() };
+    let time = map(vec![("kernel", init.param("time_preprocess.kernel", &[t / 2, 1], Init::Normal(FOURIER_INIT_STD)))]);
+    let cond = map(vec![
+        ("Dense_0", init.dense("cond_encoder.Dense_0", t, 2 * t, Init::XavierUniform)),
+        ("Dense_1", init.dense("cond_encoder.Dense_1", 2 * t, t, Init::XavierUniform)),
+    ]);
+    let mut reverse =
+        vec![("Dense_0".to_string(), init.dense("reverse_network.Dense_0", t + d + out, h, Init::XavierUniform))];
+    for i in 0..head.num_blocks {
+        let p = format!("reverse_network.MLPResNetBlock_{i}");
+        let mut block = vec![
+            ("Dense_0", init.dense(&format!("{p}.Dense_0"), h, 4 * h, Init::LecunNormal)),
+            ("Dense_1", init.dense(&format!("{p}.Dense_1"), 4 * h, h, Init::LecunNormal)),
+        ];
+        if head.use_layer_norm {
+            let scale = init.constant(&format!("{p}.LayerNorm_0.scale"), h, 1.0);
+            let bias = init.constant(&format!("{p}.LayerNorm_0.bias"), h, 0.0);
+            block.push(("LayerNorm_0", map(vec![("bias", bias), ("scale", scale)])));
+        }
+        reverse.push((format!("MLPResNetBlock_{i}"), map(block)));
+    }
+    reverse.push(("Dense_1".to_string(), init.dense("reverse_network.Dense_1", h, out, Init::XavierUniform)));
+    let reverse = Value::Map(sorted(reverse.into_iter().map(|(k, v)| (Value::from(k), v)).collect()));
+    let diffusion = map(vec![("cond_encoder", cond), ("reverse_network", reverse), ("time_preprocess", time)]);
+    kept.push((Value::from(format!("heads_{}", head.name)), map(vec![("diffusion_model", diffusion)])));
+    let initialised = init.initialised;
+
+    let rel = ckpt.strip_prefix(from).context("checkpoint outside the directory")?.to_path_buf();
+    let step_dir = rel.components().next().map(|c| c.as_os_str().to_string_lossy().into_owned()).unwrap_or_default();
+    let out_ckpt = to.join(&rel);
+    let out_dir = out_ckpt.parent().context("checkpoint without a directory")?;
+    std::fs::create_dir_all(out_dir)?;
+    copy_tree(from.join(&step_dir).as_path(), to.join(&step_dir).as_path(), &|_| false)?;
+    let mut buf = Vec::with_capacity(bytes.len());
+    rmpv::encode::write_value(&mut buf, &Value::Map(sorted(kept)))?;
+    std::fs::write(&out_ckpt, buf).with_context(|| format!("writing {}", out_ckpt.display()))?;
+    copy_tree(from, to, &|name| name == "config.json" || name == step_dir)?;
+    Ok(Report { family: Family::Octo, copied, dropped, initialised })
+}
+
+/// Fresh leaves of the Octo head, each from its own seeded stream, recorded for the report.
+struct HeadInit {
+    seed: u64,
+    counter: u64,
+    initialised: Vec<(String, Vec<usize>)>,
+}
+
+impl HeadInit {
+    fn leaf(&mut self, path: &str, shape: &[usize], values: &[f32]) -> rmpv::Value {
+        self.initialised.push((format!("heads_action.diffusion_model.{path}"), shape.to_vec()));
+        flax_leaf(shape, values)
+    }
+
+    fn param(&mut self, path: &str, shape: &[usize], kind: Init) -> rmpv::Value {
+        self.counter += 1;
+        let values = init_values(kind, shape, self.seed.wrapping_mul(SEED_MIX).wrapping_add(self.counter));
+        self.leaf(path, shape, &values)
+    }
+
+    fn constant(&mut self, path: &str, n: usize, value: f32) -> rmpv::Value {
+        self.leaf(path, &[n], &vec![value; n])
+    }
+
+    /// `nn.Dense`: kernel `(in, out)` from `kind`, zero bias.
+    fn dense(&mut self, path: &str, d_in: usize, d_out: usize, kind: Init) -> rmpv::Value {
+        let kernel = self.param(&format!("{path}.kernel"), &[d_in, d_out], kind);
+        let bias = self.constant(&format!("{path}.bias"), d_out, 0.0);
+        map(vec![("bias", bias), ("kernel", kernel)])
+    }
+}
+
+/// Initialisers of octo's diffusion head (flax.linen / jax.nn.initializers).
+#[derive(Debug, Clone, Copy)]
+enum Init {
+    /// `normal(std)`.
+    Normal(f32),
+    /// `xavier_uniform()`: uniform in ±sqrt(6 / (fan_in + fan_out)).
+    XavierUniform,
+    /// `lecun_normal()`: truncated normal, std sqrt(1 / fan_in).
+    LecunNormal,
+}
+
+/// Values of a `(fan_in, fan_out)` (or any 2-D) parameter.
+fn init_values(kind: Init, shape: &[usize], seed: u64) -> Vec<f32> {
+    let n: usize = shape.iter().product();
+    let (fan_in, fan_out) = (shape[0] as f32, shape.get(1).copied().unwrap_or(1) as f32);
+    match kind {
+        Init::Normal(std) => a4a_models::sampling::gaussian(Some(seed), n).into_iter().map(|x| x * std).collect(),
+        Init::XavierUniform => a4a_models::sampling::uniform(seed, n, (6.0 / (fan_in + fan_out)).sqrt()),
+        Init::LecunNormal => {
+            let std = (1.0 / fan_in).sqrt() / TRUNCATED_STD as f32;
+            let mut out = Vec::with_capacity(n);
+            let mut round = 0u64;
+            while out.len() < n {
+                let draws = a4a_models::sampling::gaussian(Some(seed.wrapping_add(round << 32)), 2 * n + 16);
+                out.extend(draws.into_iter().filter(|x| x.abs() <= 2.0).map(|x| x * std));
+                round += 1;
+            }
+            out.truncate(n);
+            out
+        }
+    }
+}
+
+/// One Flax ndarray leaf: extension 1 holding msgpack `[shape, "float32", C-order bytes]`.
+fn flax_leaf(shape: &[usize], values: &[f32]) -> rmpv::Value {
+    use rmpv::Value;
+    let payload = Value::Array(vec![
+        Value::Array(shape.iter().map(|&d| Value::from(d as u64)).collect()),
+        Value::from("float32"),
+        Value::Binary(values.iter().flat_map(|v| v.to_le_bytes()).collect()),
+    ]);
+    let mut buf = Vec::new();
+    // Writing into a Vec cannot fail.
+    let _ = rmpv::encode::write_value(&mut buf, &payload);
+    Value::Ext(FLAX_EXT_NDARRAY, buf)
+}
+
+fn map(entries: Vec<(&str, rmpv::Value)>) -> rmpv::Value {
+    rmpv::Value::Map(sorted(entries.into_iter().map(|(k, v)| (rmpv::Value::from(k), v)).collect()))
+}
+
+/// Map entries in key order, as flax writes them.
+fn sorted(mut entries: Vec<(rmpv::Value, rmpv::Value)>) -> Vec<(rmpv::Value, rmpv::Value)> {
+    entries.sort_by(|a, b| a.0.as_str().cmp(&b.0.as_str()));
+    entries
 }
 
 fn is_hf_weights(name: &str) -> bool {

@@ -14,6 +14,10 @@ use serde_json::Value;
 
 /// Actions must match the reference this closely (float32 on both sides).
 const TOL: f32 = 1e-4;
+/// Octo after transfer runs a freshly initialised, untrained diffusion head: its eps is far
+/// from the noise and the first reverse step scales it by 1/sqrt(1 - 0.999) = 31.6 before the
+/// clip, so 20 float32 steps drift further (measured 1.1e-4, robot units with std up to 2).
+const UNTRAINED_OCTO_TOL: f32 = 5e-4;
 
 fn fixture(name: &str) -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("../fixtures/affordance").join(name)
@@ -133,6 +137,34 @@ fn transferred_pi0_serves_as_stage_two() -> Result<()> {
 #[test]
 fn transferred_pi05_serves_as_stage_two() -> Result<()> {
     check_lerobot("pi05", Family::Pi05)
+}
+
+/// Octo: the transferred Flax tree (fresh `heads_action` from seed 0) serves as stage two and
+/// matches octo's sampling on the same checkpoint.
+#[test]
+fn transferred_octo_serves_as_stage_two() -> Result<()> {
+    let out = transfer("octo_stage1", "octo")?;
+    let policy = a4a_models::load(&out, &LoadOptions::default())?;
+    assert_eq!((policy.spec().family, policy.spec().stage), (Family::Octo, Stage::Action));
+    let cases = fixture("cases");
+    let opts = BatchOptions { unnorm_key: Some("bridge_dataset".into()), ..Default::default() };
+    let requests = batch_io::read_requests(&cases.join("octo_stage1.stage2.in.safetensors"), policy.as_ref(), &opts)?;
+    let outputs = Device::Cpu.with_context(|| batch_io::run_requests(policy.as_ref(), &requests))?;
+    let expected = candle_core::safetensors::load(cases.join("octo_stage1.stage2.expected.safetensors"), &Device::Cpu)?;
+    let want: Vec<f32> = expected.get("action").context("action")?.flatten_all()?.to_vec1()?;
+    let got: Vec<f32> = outputs
+        .iter()
+        .map(|o| match o {
+            Output::Actions(a) => Ok(a.values.clone()),
+            other => bail!("expected actions, got {other:?}"),
+        })
+        .collect::<Result<Vec<_>>>()?
+        .concat();
+    assert_eq!(got.len(), want.len());
+    let d = got.iter().zip(&want).map(|(x, y)| (x - y).abs()).fold(0.0, f32::max);
+    assert!(d < UNTRAINED_OCTO_TOL, "octo stage-two actions differ from octo's by {d}");
+    std::fs::remove_dir_all(&out).ok();
+    Ok(())
 }
 
 /// The offline runner on a stage-one case writes the reference's tracks.

@@ -14,6 +14,11 @@ Writes under --out (normally fixtures/affordance/):
                                    <step>/default/checkpoint (Flax msgpack)
   cases/octo_stage1.in.safetensors        runner inputs (images, history, points, noise, task)
   cases/octo_stage1.expected.safetensors  readout, normalised residuals, tracks
+  cases/octo_stage1.stage2.{in,expected}.safetensors
+                                   after `a4a-server transfer --seed 0` ($A4A_SERVER, default
+                                   `cargo run -p a4a-server`): the transferred tree restored
+                                   against the native module's parameter shapes (what octo's
+                                   `load_pretrained` requires), then octo's sampling on it
 
 Run through run.sh (OCTO_SRC: a checkout of the octo source, which no package registry has).
 """
@@ -21,6 +26,8 @@ Run through run.sh (OCTO_SRC: a checkout of the octo source, which no package re
 import argparse
 import json
 import os
+import shlex
+import subprocess
 import sys
 import tempfile
 import types
@@ -117,8 +124,37 @@ def decode(points, valid, residuals):
     return np.where(valid[:, :, None, None], tracks, np.broadcast_to(p[:, :, None], tracks.shape)).astype(np.float32)
 
 
+def run_transfer(src, dst):
+    cmd = os.environ.get("A4A_SERVER")
+    base = shlex.split(cmd) if cmd else ["cargo", "run", "--quiet", "-p", "a4a-server", "--"]
+    subprocess.run(base + ["transfer", "--from", str(src), "--to", str(dst), "--seed", "0"], check=True, cwd=ROOT)
+
+
+def restore_native(OctoModule, cfg, stage1_params, dst):
+    """The transferred checkpoint restored against the native module's parameter shapes, as
+    octo's `load_pretrained` restores it; shared leaves must be the stage-one ones."""
+    import jax
+    from flax import serialization
+    native = OctoModule.create(**cfg["model"])
+    obs, task = of.example_batch(cfg)
+    shapes = jax.eval_shape(lambda: native.init(jax.random.PRNGKey(0), obs, task, obs["timestep_pad_mask"],
+                                                train=False))["params"]
+    (ckpt,) = sorted(Path(dst).glob("*/default/checkpoint"))
+    restored = serialization.msgpack_restore(ckpt.read_bytes())
+    want = {p: tuple(v.shape) for p, v in of.flatten(shapes)}
+    got = {p: tuple(np.shape(v)) for p, v in of.flatten(restored)}
+    assert want == got, sorted(set(want.items()) ^ set(got.items()))[:5]
+    shared = dict(of.flatten(stage1_params))
+    for p, v in of.flatten(restored):
+        if p in shared:
+            assert np.array_equal(v, shared[p]), p
+    assert "a4a" not in json.loads((Path(dst) / "config.json").read_text())
+    return native, restored
+
+
 def make(OctoModule, out):
     import jax
+    import jax.numpy as jnp
     from safetensors.numpy import save_file
 
     cfg = of.full_config("tiny")
@@ -199,6 +235,35 @@ def make(OctoModule, out):
               str(cases / "octo_stage1.expected.safetensors"), metadata={"format": "np"})
     clipped = np.mean(np.abs(residuals) >= 4.999)
     print(f"octo_stage1: residuals {residuals.shape}, clipped {clipped:.2f}")
+
+    with tempfile.TemporaryDirectory() as tmp:
+        dst = Path(tmp) / "stage2"
+        run_transfer(d, dst)
+        native, restored = restore_native(OctoModule, cfg, params, dst)
+        stats = json.loads((dst / "dataset_statistics.json").read_text())["bridge_dataset"]["action"]
+        mean, std, mask = (np.asarray(stats[k]) for k in ("mean", "std", "mask"))
+        del obs["points_state"]
+
+        @jax.jit
+        def sample_native(params, obs, tasks, rng):
+            # OctoModel.sample_actions, NORMAL un-normalisation.
+            out = native.apply({"params": params}, obs, tasks, obs["timestep_pad_mask"], train=False,
+                               method="octo_transformer")
+            head = native.bind({"params": params}).heads["action"]
+            a = head.predict_action(out, train=False, rng=rng, embodiment_action_dim=len(mean))[..., : len(mask)]
+            return jnp.where(mask, a * std + mean, a)
+
+        action = np.asarray(sample_native(restored, obs, tasks, prng), np.float32)
+        draws, r = [], prng
+        for _ in range(STEPS + 1):
+            r, k = jax.random.split(r)
+            draws.append(np.asarray(jax.random.normal(k, (BATCH, of.WINDOW, 28))))
+        stage2_in = {k: v for k, v in inputs.items() if not k.startswith("observation.points")}
+        stage2_in["noise"] = np.stack(draws, 1)[:, :, -1, :].reshape(BATCH, STEPS + 1, 4, 7).astype(np.float32)
+        save_file(stage2_in, str(cases / "octo_stage1.stage2.in.safetensors"), metadata={"task": json.dumps(TASKS)})
+        save_file({"action": action}, str(cases / "octo_stage1.stage2.expected.safetensors"),
+                  metadata={"unnorm_key": "bridge_dataset"})
+    print(f"octo_stage1: transferred, stage-two action {action.shape}")
 
 
 def main():
