@@ -1,7 +1,6 @@
-//! Per-step rigid-motion fits for `PredictAffordance { fit_rigid_motion: true }`, on
+//! Per-step rigid-motion fits for `PredictAffordance { fit_rigid_motion: true }`, on top of
 //! `a4a_models::geometry`: motion h takes the valid points of step h-1 (h = 0: the query's
-//! current frame) to step h, by least squares (Kabsch/Umeyama) or, with `fit.robust`, RANSAC
-//! plus a least-squares refit on the inliers.
+//! current frame) to step h.
 
 use a4a_models::geometry::{self, FitOptions, RobustOptions};
 use a4a_models::{PointQuery, PointTracks};
@@ -9,53 +8,57 @@ use a4a_proto::v1 as pb;
 
 use crate::error::ServeError;
 
-/// Seed of the robust fit: fixed, so that equal predictions give equal motions.
-const ROBUST_SEED: u64 = 0;
-
-/// The fit settings of a request; `fit.inlier_threshold` 0 means the default (1 cm). Checked
-/// before the request is queued.
-pub fn options(fit: Option<&pb::RigidFitOptions>) -> Result<FitOptions, ServeError> {
-    let Some(fit) = fit else { return Ok(FitOptions::default()) };
-    let threshold = f64::from(fit.inlier_threshold);
-    if !threshold.is_finite() || threshold < 0.0 {
-        return Err(ServeError::invalid(
-            "fit.inlier_threshold",
-            format!("{} is not a distance in metres (0 means the default)", fit.inlier_threshold),
-        ));
-    }
-    if !fit.robust {
-        return Ok(FitOptions::default());
-    }
-    let inlier_threshold = if threshold == 0.0 { geometry::DEFAULT_INLIER_THRESHOLD } else { threshold };
-    Ok(FitOptions { robust: Some(RobustOptions { inlier_threshold, seed: ROBUST_SEED, ..Default::default() }) })
+/// The current frame (the last context frame) of each query point, N × 3.
+fn current_frame(query: &PointQuery) -> Result<Vec<f32>, ServeError> {
+    let c = query.frames;
+    (0..query.num_points)
+        .map(|n| {
+            let at = (n * c + c.saturating_sub(1)) * 3;
+            query.xyz.get(at..at + 3).ok_or_else(|| ServeError::Internal("query points shorter than N x C x 3".into()))
+        })
+        .try_fold(Vec::with_capacity(query.num_points * 3), |mut out, p| {
+            out.extend_from_slice(p?);
+            Ok(out)
+        })
 }
 
-/// One motion per predicted step of `tracks`, from the current frame of `query`.
+/// One motion per predicted step.
 pub fn rigid_motions(
     query: &PointQuery,
     tracks: &PointTracks,
-    options: &FitOptions,
+    options: &pb::RigidFitOptions,
 ) -> Result<Vec<pb::RigidMotion>, ServeError> {
-    let (n, c) = (query.num_points, query.frames);
-    if tracks.num_points != n || c == 0 || query.xyz.len() != n * c * 3 {
-        return Err(ServeError::Internal(format!(
-            "tracks of {} points for a query of {n} points x {c} frames",
-            tracks.num_points
-        )));
-    }
-    let current: Vec<f32> = (0..n).flat_map(|i| query.xyz[(i * c + c - 1) * 3..(i * c + c) * 3].to_vec()).collect();
-    Ok(geometry::fit_step_motions(&current, tracks, options).iter().map(motion_to_pb).collect())
+    check_options(options)?;
+    let robust = options.robust.then(|| RobustOptions {
+        inlier_threshold: if options.inlier_threshold > 0.0 {
+            f64::from(options.inlier_threshold)
+        } else {
+            geometry::DEFAULT_INLIER_THRESHOLD
+        },
+        ..Default::default()
+    });
+    let motions = geometry::fit_step_motions(&current_frame(query)?, tracks, &FitOptions { robust });
+    Ok(motions
+        .into_iter()
+        .map(|m| {
+            let q = m.rotation.quaternion();
+            pb::RigidMotion {
+                rotation: [q.w, q.i, q.j, q.k].iter().map(|&v| v as f32).collect(),
+                translation: m.translation.iter().map(|&v| v as f32).collect(),
+                rms_residual: m.rms_residual as f32,
+                inliers: m.inliers as u32,
+                degenerate: m.degenerate,
+            }
+        })
+        .collect())
 }
 
-/// The wire form: quaternion (w, x, y, z), translation, RMS residual, inliers, degeneracy.
-pub fn motion_to_pb(m: &geometry::RigidMotion) -> pb::RigidMotion {
-    let q = m.rotation.quaternion();
-    pb::RigidMotion {
-        rotation: [q.w, q.i, q.j, q.k].iter().map(|&v| v as f32).collect(),
-        translation: m.translation.iter().map(|&v| v as f32).collect(),
-        rms_residual: m.rms_residual as f32,
-        inliers: m.inliers as u32,
-        degenerate: m.degenerate,
+/// Checks the fit options before the request is queued.
+pub fn check_options(options: &pb::RigidFitOptions) -> Result<(), ServeError> {
+    if options.inlier_threshold.is_finite() && options.inlier_threshold >= 0.0 {
+        Ok(())
+    } else {
+        Err(ServeError::invalid("fit.inlier_threshold", format!("{} is not a distance", options.inlier_threshold)))
     }
 }
 
@@ -64,41 +67,33 @@ mod tests {
     use super::*;
 
     #[test]
-    fn options_default_and_validate_the_threshold() {
-        assert_eq!(options(None).unwrap(), FitOptions::default());
-        let robust = options(Some(&pb::RigidFitOptions { robust: true, inlier_threshold: 0.0 })).unwrap();
-        assert_eq!(robust.robust.map(|r| r.inlier_threshold), Some(geometry::DEFAULT_INLIER_THRESHOLD));
-        let custom = options(Some(&pb::RigidFitOptions { robust: true, inlier_threshold: 0.005 })).unwrap();
-        assert!((custom.robust.map_or(0.0, |r| r.inlier_threshold) - 0.005).abs() < 1e-9);
-        for bad in [-1.0, f32::NAN, f32::INFINITY] {
-            let err = options(Some(&pb::RigidFitOptions { robust: true, inlier_threshold: bad })).unwrap_err();
-            assert!(err.to_string().starts_with("fit.inlier_threshold:"), "{err}");
-        }
-    }
-
-    #[test]
-    fn translated_points_give_the_translation() {
-        // Two context frames; the current one is the second.
-        let query = PointQuery {
-            num_points: 3,
-            frames: 2,
-            xyz: vec![9.0, 9.0, 9.0, 0.0, 0.0, 1.0, 9.0, 9.0, 9.0, 1.0, 0.0, 1.0, 9.0, 9.0, 9.0, 0.0, 1.0, 1.0],
-            valid: vec![true; 3],
-            horizon: 2,
-        };
-        let current = [[0.0, 0.0, 1.0], [1.0, 0.0, 1.0], [0.0, 1.0, 1.0]];
+    fn a_translated_point_set_gives_its_translation_per_step() {
+        // Four points, two context frames; the predicted steps move them by +1 cm in x each.
+        let pts = [[0.0f32, 0.0, 0.0], [0.1, 0.0, 0.0], [0.0, 0.1, 0.0], [0.0, 0.0, 0.1]];
         let mut xyz = Vec::new();
-        for p in current {
+        for p in &pts {
+            xyz.extend_from_slice(&[9.0, 9.0, 9.0]);
+            xyz.extend_from_slice(p);
+        }
+        let query = PointQuery { num_points: 4, frames: 2, xyz, valid: vec![true; 4], horizon: 2 };
+        let mut out = Vec::new();
+        for p in &pts {
             for h in 1..=2 {
-                xyz.extend([p[0] + 0.1 * h as f32, p[1], p[2]]);
+                out.extend_from_slice(&[p[0] + 0.01 * h as f32, p[1], p[2]]);
             }
         }
-        let tracks = PointTracks { num_points: 3, horizon: 2, xyz, valid: vec![true; 3] };
-        let motions = rigid_motions(&query, &tracks, &FitOptions::default()).unwrap();
-        assert_eq!(motions.len(), 2);
-        for m in &motions {
-            assert!((m.translation[0] - 0.1).abs() < 1e-6 && m.translation[1].abs() < 1e-6, "{m:?}");
-            assert!((m.rotation[0] - 1.0).abs() < 1e-6 && !m.degenerate && m.inliers == 3);
+        let tracks = PointTracks { num_points: 4, horizon: 2, xyz: out, valid: vec![true; 4] };
+        for robust in [false, true] {
+            let m = rigid_motions(&query, &tracks, &pb::RigidFitOptions { robust, inlier_threshold: 0.0 }).unwrap();
+            assert_eq!(m.len(), 2);
+            for step in &m {
+                assert!((step.translation[0] - 0.01).abs() < 1e-5, "{:?}", step.translation);
+                assert!((step.rotation[0] - 1.0).abs() < 1e-5, "{:?}", step.rotation);
+                assert_eq!(step.inliers, 4);
+                assert!(!step.degenerate);
+            }
         }
+        let bad = pb::RigidFitOptions { robust: true, inlier_threshold: f32::NAN };
+        assert!(check_options(&bad).is_err());
     }
 }

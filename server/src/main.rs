@@ -4,6 +4,7 @@ use a4a_server::config::{FileConfig, ServeArgs};
 use anyhow::Context;
 use clap::{Parser, Subcommand};
 
+mod bench;
 mod predict;
 mod transfer;
 
@@ -23,6 +24,8 @@ enum Command {
     Predict(predict::PredictArgs),
     /// Turn a stage-one (affordance) checkpoint into the stage-two initialisation, natively.
     Transfer(transfer::TransferArgs),
+    /// Time `prepare` + `forward` of a safetensors batch (one JSON line per run).
+    Bench(bench::BenchArgs),
 }
 
 fn main() -> anyhow::Result<()> {
@@ -34,6 +37,7 @@ fn main() -> anyhow::Result<()> {
         Command::Serve(args) => serve(args),
         Command::Predict(args) => predict::run(args),
         Command::Transfer(args) => transfer::run(args),
+        Command::Bench(args) => bench::run(args),
     }
 }
 
