@@ -284,5 +284,8 @@ fn broken_stage_one_directories_fail_naming_the_problem() -> Result<()> {
     let err = a4a_models::load(&d, &opts).err().context("must fail")?.to_string();
     assert!(err.contains("model.safetensors") && err.contains("point projector takes 28 values"), "{err}");
     ensure!(a4a_models::load(&dir("openvla_stage1"), &opts).is_ok());
+    for tag in ["nohead", "tokens", "mixed", "stats", "points"] {
+        std::fs::remove_dir_all(std::env::temp_dir().join(format!("a4a-aff-{}-{tag}", std::process::id()))).ok();
+    }
     Ok(())
 }
