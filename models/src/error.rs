@@ -19,7 +19,7 @@ pub enum PolicyError {
         reason: String,
     },
     /// The request asks a model for what its stage does not do.
-    #[error("the model is a {stage}-stage model: {reason}")]
+    #[error("the model is an {stage}-stage model: {reason}")]
     WrongStage {
         /// The model's stage.
         stage: Stage,
