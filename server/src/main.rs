@@ -5,6 +5,7 @@ use anyhow::Context;
 use clap::{Parser, Subcommand};
 
 mod bench;
+mod convert;
 mod predict;
 mod transfer;
 
@@ -22,6 +23,8 @@ enum Command {
     Serve(ServeArgs),
     /// Run a model on a safetensors batch of LeRobot-named inputs and write the outputs.
     Predict(predict::PredictArgs),
+    /// Convert an Octo checkpoint directory (Flax msgpack) to one with model.safetensors.
+    Convert(convert::ConvertArgs),
     /// Turn a stage-one (affordance) checkpoint into the stage-two initialisation, natively.
     Transfer(transfer::TransferArgs),
     /// Time `prepare` + `forward` of a safetensors batch (one JSON line per run).
@@ -36,6 +39,7 @@ fn main() -> anyhow::Result<()> {
     match Cli::parse().command {
         Command::Serve(args) => serve(args),
         Command::Predict(args) => predict::run(args),
+        Command::Convert(args) => convert::run(args),
         Command::Transfer(args) => transfer::run(args),
         Command::Bench(args) => bench::run(args),
     }

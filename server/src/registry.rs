@@ -59,7 +59,7 @@ impl Model {
         };
         Err(ServeError::Policy(PolicyError::WrongStage {
             stage: actual,
-            reason: format!("{rpc} needs a {stage}-stage model; call {other} for model {:?}", self.name),
+            reason: format!("{rpc} needs an {stage}-stage model; call {other} for model {:?}", self.name),
         }))
     }
 

@@ -6,6 +6,10 @@
 //!
 //! Parameters are read in the Flax layout of the released checkpoints (`flax.rs`): Dense kernels
 //! `(in, out)`, conv kernels HWIO, attention kernels `(D, heads, head_dim)`.
+//!
+//! Stage one (A4A affordance, `docs/model-formats.md`): [`OctoConfig::with_points`] adds the
+//! `obs_points` observation group (one point-state token per window step, valid at the current
+//! step only) and replaces the action head by `heads_points` over `[H, N·3]` residuals.
 
 use std::collections::BTreeMap;
 
@@ -148,6 +152,9 @@ pub struct HeadConfig {
     pub diffusion_steps: usize,
 }
 
+/// Name of the stage-one point-state observation tokenizer (its group is `obs_points`).
+pub const POINTS_TOKENIZER: &str = "points";
+
 /// Everything the network needs, checked against what this port implements.
 #[derive(Debug, Clone, PartialEq)]
 pub struct OctoConfig {
@@ -171,11 +178,25 @@ pub struct OctoConfig {
     pub repeat_task_tokens: bool,
     /// Group assignment of `BlockTransformer._get_position` (`side="right"` when true).
     pub use_correct_attention: bool,
-    /// The action head.
+    /// The action head (stage one: the residual head).
     pub head: HeadConfig,
+    /// Stage one: values of the point state fed to `obs_points_projection`.
+    pub points: Option<usize>,
 }
 
 impl OctoConfig {
+    /// The stage-one network: the `obs_points` group over `point_state_len` inputs, and the head
+    /// `heads_points` with the native head's settings over `horizon` steps of `residual_dim`.
+    pub fn with_points(&self, point_state_len: usize, horizon: usize, residual_dim: usize) -> Self {
+        let head = HeadConfig {
+            name: POINTS_TOKENIZER.into(),
+            action_horizon: horizon,
+            action_dim: residual_dim,
+            ..self.head.clone()
+        };
+        OctoConfig { points: Some(point_state_len), head, ..self.clone() }
+    }
+
     /// Resolves the `model` block; errors say which setting this port does not implement.
     pub fn from_model(m: &ModelConfig) -> std::result::Result<Self, String> {
         if m.transformer_kwargs.add_position_embedding {
@@ -293,6 +314,7 @@ impl OctoConfig {
             repeat_task_tokens: m.repeat_task_tokens,
             use_correct_attention: m.use_correct_attention,
             head,
+            points: None,
         })
     }
 }
@@ -370,10 +392,65 @@ impl Module for Conv {
     }
 }
 
+/// Conv bias + GroupNorm + ReLU in one pass per group (NCHW, CPU): the three are ~12 candle
+/// passes over the largest activations of the stem.
+#[derive(Debug, Clone)]
+struct ConvBiasGroupNormRelu {
+    conv_bias: Vec<f32>,
+    scale: Vec<f32>,
+    bias: Vec<f32>,
+    groups: usize,
+}
+
+impl candle_core::CustomOp1 for ConvBiasGroupNormRelu {
+    fn name(&self) -> &'static str {
+        "octo-conv-bias-group-norm-relu"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s: &candle_core::CpuStorage,
+        l: &candle_core::Layout,
+    ) -> Result<(candle_core::CpuStorage, candle_core::Shape)> {
+        let src = cpu_f32(s, l, self.name())?;
+        let (_, c, h, w) = l.shape().dims4()?;
+        if c != self.scale.len() || c % self.groups != 0 {
+            candle_core::bail!("{}: {c} channels for {} groups of {}", self.name(), self.groups, self.scale.len());
+        }
+        let per = c / self.groups;
+        let plane = h * w;
+        let mut out = src.to_vec();
+        par_rows(&mut out, per * plane, |r, block| {
+            let c0 = (r % self.groups) * per;
+            let (mut sum, mut sq) = (0f64, 0f64);
+            for (k, ch) in block.chunks_mut(plane).enumerate() {
+                let b = self.conv_bias[c0 + k];
+                for v in ch.iter_mut() {
+                    *v += b;
+                    sum += f64::from(*v);
+                    sq += f64::from(*v) * f64::from(*v);
+                }
+            }
+            let n = (per * plane) as f64;
+            let mean = sum / n;
+            let var = (sq / n - mean * mean).max(0.0);
+            let rstd = (1.0 / (var + NORM_EPS).sqrt()) as f32;
+            let mean = mean as f32;
+            for (k, ch) in block.chunks_mut(plane).enumerate() {
+                let (g, b) = (self.scale[c0 + k] * rstd, self.bias[c0 + k]);
+                for v in ch.iter_mut() {
+                    *v = ((*v - mean) * g + b).max(0.0);
+                }
+            }
+        });
+        Ok((candle_core::CpuStorage::F32(out), l.shape().clone()))
+    }
+}
+
 /// `SmallStem`: [StdConv → GroupNorm → ReLU]×n, then a patch-embedding conv.
 #[derive(Debug, Clone)]
 struct SmallStem {
-    convs: Vec<(Conv, candle_nn::GroupNorm)>,
+    convs: Vec<(Conv, candle_nn::GroupNorm, ConvBiasGroupNormRelu)>,
     embedding: Conv,
 }
 
@@ -392,9 +469,15 @@ impl SmallStem {
                 vb.pp(format!("StdConv_{i}")),
             )?;
             let gn = vb.pp(format!("GroupNorm_{i}"));
-            let norm =
-                candle_nn::GroupNorm::new(gn.get(f, "scale")?, gn.get(f, "bias")?, f, GROUP_NORM_GROUPS, NORM_EPS)?;
-            convs.push((conv, norm));
+            let (scale, bias) = (gn.get(f, "scale")?, gn.get(f, "bias")?);
+            let fused = ConvBiasGroupNormRelu {
+                conv_bias: conv.bias.to_dtype(DType::F32)?.to_vec1()?,
+                scale: scale.to_dtype(DType::F32)?.to_vec1()?,
+                bias: bias.to_dtype(DType::F32)?.to_vec1()?,
+                groups: GROUP_NORM_GROUPS,
+            };
+            let norm = candle_nn::GroupNorm::new(scale, bias, f, GROUP_NORM_GROUPS, NORM_EPS)?;
+            convs.push((conv, norm, fused));
             c = f;
         }
         let p = cfg.patch_size / 16;
@@ -405,8 +488,13 @@ impl SmallStem {
     /// (N, C, H, W) pixels in [-1, 1] → (N, h·w, num_features), tokens row-major over (h, w).
     fn forward(&self, xs: &Tensor) -> Result<Tensor> {
         let mut xs = xs.clone();
-        for (conv, norm) in &self.convs {
-            xs = norm.forward(&conv.forward(&xs)?)?.relu()?;
+        for (conv, norm, fused) in &self.convs {
+            xs = if xs.device().is_cpu() && xs.dtype() == DType::F32 {
+                let ys = xs.conv2d(&conv.weight, conv.padding, conv.stride, 1, 1)?;
+                ys.contiguous()?.apply_op1_no_bwd(fused)?
+            } else {
+                norm.forward(&conv.forward(&xs)?)?.relu()?
+            };
         }
         let xs = self.embedding.forward(&xs)?;
         let (n, c, h, w) = xs.dims4()?;
@@ -482,22 +570,31 @@ impl EncoderBlock {
         })
     }
 
-    /// `bias`: (B, 1, L, L), 0 where attention is allowed and f32::MIN where it is not.
-    fn forward(&self, xs: &Tensor, bias: &Tensor) -> Result<Tensor> {
+    /// `keep`: (B, 1, L, L) u8 attention mask. With `rows`, only those query rows are computed
+    /// (keys and values still span the sequence) and (B, rows, D) comes back.
+    fn forward(&self, xs: &Tensor, keep: &Tensor, rows: Option<&Tensor>) -> Result<Tensor> {
         let (b_sz, seq_len, d) = xs.dims3()?;
         let y = self.ln0.forward(xs)?;
         let qkv = y.reshape((b_sz * seq_len, d))?.matmul(&self.qkv)?.broadcast_add(&self.qkv_bias)?;
         let qkv = qkv.reshape((b_sz, seq_len, 3, self.num_heads, self.head_dim))?.permute((2, 0, 3, 1, 4))?;
+        let (q, keep, residual) = match rows {
+            None => (qkv.i(0)?.contiguous()?, keep.clone(), xs.clone()),
+            Some(r) => (
+                qkv.i(0)?.contiguous()?.index_select(r, 2)?,
+                keep.index_select(r, 2)?,
+                xs.contiguous()?.index_select(r, 1)?,
+            ),
+        };
+        let n = q.dim(2)?;
         // flax MultiHeadDotProductAttention scales q by 1/sqrt(head_dim) before the dot.
-        let q = (qkv.i(0)?.contiguous()? / (self.head_dim as f64).sqrt())?;
+        let q = (q / (self.head_dim as f64).sqrt())?;
         let k = qkv.i(1)?.contiguous()?;
         let v = qkv.i(2)?.contiguous()?;
-        let logits = q.matmul(&k.t()?)?.broadcast_add(bias)?;
-        let w = candle_nn::ops::softmax_last_dim(&logits)?;
-        let o = w.matmul(&v)?.transpose(1, 2)?.reshape((b_sz * seq_len, self.num_heads * self.head_dim))?;
-        let o = o.matmul(&self.out_kernel)?.broadcast_add(&self.out_bias)?.reshape((b_sz, seq_len, d))?;
-        let xs = (xs + o)?;
-        let y = self.mlp1.forward(&self.mlp0.forward(&self.ln1.forward(&xs)?)?.gelu()?)?;
+        let w = masked_softmax(&q.matmul(&k.t()?)?, &keep)?;
+        let o = w.matmul(&v)?.transpose(1, 2)?.reshape((b_sz * n, self.num_heads * self.head_dim))?;
+        let o = o.matmul(&self.out_kernel)?.broadcast_add(&self.out_bias)?.reshape((b_sz, n, d))?;
+        let xs = (residual + o)?;
+        let y = self.mlp1.forward(&gelu(&self.mlp0.forward(&self.ln1.forward(&xs)?)?)?)?;
         xs + y
     }
 }
@@ -584,6 +681,128 @@ pub fn cosine_betas(steps: usize) -> Vec<f32> {
 }
 
 // ---------------------------------------------------------------------------------------------
+// Fused CPU kernels: candle runs gelu and masked softmax as several passes (and tanh through
+// expm1); at Octo's sizes these passes cost as much as the matmuls.
+
+/// Runs `f(row_index, row)` over the rows of `data` on all cores.
+fn par_rows(data: &mut [f32], row: usize, f: impl Fn(usize, &mut [f32]) + Sync) {
+    let rows = data.len() / row.max(1);
+    let threads = std::thread::available_parallelism().map_or(1, |n| n.get()).min(rows.max(1));
+    let per = rows.div_ceil(threads).max(1);
+    std::thread::scope(|s| {
+        for (c, chunk) in data.chunks_mut(per * row).enumerate() {
+            let f = &f;
+            s.spawn(move || {
+                for (k, r) in chunk.chunks_mut(row).enumerate() {
+                    f(c * per + k, r);
+                }
+            });
+        }
+    });
+}
+
+fn cpu_f32<'a>(s: &'a candle_core::CpuStorage, l: &candle_core::Layout, op: &str) -> Result<&'a [f32]> {
+    match (s, l.contiguous_offsets()) {
+        (candle_core::CpuStorage::F32(v), Some((a, b))) => Ok(&v[a..b]),
+        _ => candle_core::bail!("{op}: needs a contiguous f32 tensor"),
+    }
+}
+
+/// GELU, tanh form: `0.5x(1 + tanh(z)) = x·sigmoid(2z)`, z = √(2/π)(x + 0.044715x³).
+struct GeluTanh;
+
+impl candle_core::CustomOp1 for GeluTanh {
+    fn name(&self) -> &'static str {
+        "octo-gelu-tanh"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s: &candle_core::CpuStorage,
+        l: &candle_core::Layout,
+    ) -> Result<(candle_core::CpuStorage, candle_core::Shape)> {
+        const TWO_SQRT_2_OVER_PI: f32 = 2.0 * std::f32::consts::FRAC_2_SQRT_PI * std::f32::consts::FRAC_1_SQRT_2;
+        let src = cpu_f32(s, l, self.name())?;
+        let mut out = src.to_vec();
+        let row = out.len().div_ceil(64).max(1);
+        par_rows(&mut out, row, |_, r| {
+            for v in r.iter_mut() {
+                let x = *v;
+                *v = x / (1.0 + (-TWO_SQRT_2_OVER_PI * (x + 0.044_715 * x * x * x)).exp());
+            }
+        });
+        Ok((candle_core::CpuStorage::F32(out), l.shape().clone()))
+    }
+}
+
+fn gelu(xs: &Tensor) -> Result<Tensor> {
+    if xs.device().is_cpu() && xs.dtype() == DType::F32 {
+        xs.contiguous()?.apply_op1_no_bwd(&GeluTanh)
+    } else {
+        xs.gelu()
+    }
+}
+
+/// `softmax(where(keep, logits, f32::MIN))` over the last dim (flax's masked attention), with
+/// logits (B, H, Lq, Lk) and keep (B, 1, Lq, Lk) u8.
+struct MaskedSoftmax;
+
+impl candle_core::CustomOp2 for MaskedSoftmax {
+    fn name(&self) -> &'static str {
+        "octo-masked-softmax"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &candle_core::CpuStorage,
+        l1: &candle_core::Layout,
+        s2: &candle_core::CpuStorage,
+        l2: &candle_core::Layout,
+    ) -> Result<(candle_core::CpuStorage, candle_core::Shape)> {
+        let logits = cpu_f32(s1, l1, self.name())?;
+        let keep = match (s2, l2.contiguous_offsets()) {
+            (candle_core::CpuStorage::U8(v), Some((a, b))) => &v[a..b],
+            _ => candle_core::bail!("{}: keep must be a contiguous u8 tensor", self.name()),
+        };
+        let (b_sz, heads, lq, lk) = l1.shape().dims4()?;
+        if l2.shape().dims() != [b_sz, 1, lq, lk] {
+            candle_core::bail!("{}: keep {:?} for logits {:?}", self.name(), l2.shape(), l1.shape());
+        }
+        let mut out = logits.to_vec();
+        par_rows(&mut out, lk, |r, row| {
+            let (b, q) = (r / (heads * lq), r % lq);
+            let k = &keep[(b * lq + q) * lk..(b * lq + q + 1) * lk];
+            let max = row.iter().zip(k).filter(|(_, k)| **k != 0).map(|(x, _)| *x).fold(f32::NEG_INFINITY, f32::max);
+            if max == f32::NEG_INFINITY {
+                // Every key masked: flax's softmax over equal f32::MIN logits is uniform.
+                row.fill(1.0 / lk as f32);
+                return;
+            }
+            let mut sum = 0.0f32;
+            for (x, k) in row.iter_mut().zip(k) {
+                *x = if *k != 0 { (*x - max).exp() } else { 0.0 };
+                sum += *x;
+            }
+            for x in row.iter_mut() {
+                *x /= sum;
+            }
+        });
+        Ok((candle_core::CpuStorage::F32(out), l1.shape().clone()))
+    }
+}
+
+/// Attention weights from logits and the keep mask.
+fn masked_softmax(logits: &Tensor, keep: &Tensor) -> Result<Tensor> {
+    if logits.device().is_cpu() && logits.dtype() == DType::F32 {
+        logits.contiguous()?.apply_op2_no_bwd(&keep.contiguous()?, &MaskedSoftmax)
+    } else {
+        let neg = Tensor::full(f32::MIN, logits.shape(), logits.device())?.to_dtype(logits.dtype())?;
+        let masked = keep.broadcast_as(logits.shape())?.where_cond(logits, &neg)?;
+        candle_nn::ops::softmax_last_dim(&masked)
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
 // Token groups and the block-causal mask (block_transformer.py).
 
 /// When one group may attend another (`AttentionRule`, the two the released models use).
@@ -633,10 +852,8 @@ pub fn groups(cfg: &OctoConfig, image_tokens: &[Option<usize>], text_tokens: usi
     let obs_rules = vec![("task_*".to_string(), Rule::Causal), ("obs_*".to_string(), Rule::Causal)];
     let lang_group = format!("task_{}", cfg.language);
     let mut out = vec![Group { name: lang_group.clone(), tokens: text_tokens, prefix: true, rules: task_rules }];
-    for (tok, n) in cfg.image_tokenizers.iter().zip(image_tokens) {
-        if let Some(n) = n {
-            out.push(Group { name: format!("obs_{}", tok.name), tokens: *n, prefix: false, rules: obs_rules.clone() });
-        }
+    for (name, n) in observation_groups(cfg, image_tokens) {
+        out.push(Group { name: format!("obs_{name}"), tokens: n, prefix: false, rules: obs_rules.clone() });
     }
     if cfg.repeat_task_tokens {
         out.push(Group {
@@ -652,6 +869,18 @@ pub fn groups(cfg: &OctoConfig, image_tokens: &[Option<usize>], text_tokens: usi
         rules.push((g.clone(), Rule::Causal));
         out.push(Group { name: g, tokens: *n, prefix: false, rules });
     }
+    out
+}
+
+/// Observation tokenizers in Flax's (sorted-name) order with their tokens per timestep: the
+/// present image tokenizers and, at stage one, the one-token `points` group.
+fn observation_groups(cfg: &OctoConfig, image_tokens: &[Option<usize>]) -> Vec<(String, usize)> {
+    let mut out: Vec<(String, usize)> =
+        cfg.image_tokenizers.iter().zip(image_tokens).filter_map(|(t, n)| n.map(|n| (t.name.clone(), n))).collect();
+    if cfg.points.is_some() {
+        out.push((POINTS_TOKENIZER.to_string(), 1));
+    }
+    out.sort_by(|a, b| a.0.cmp(&b.0));
     out
 }
 
@@ -715,6 +944,8 @@ pub struct OctoInputs {
     pub text_hidden: Tensor,
     /// (B,) u8: whether the instruction counts (false for goal-only tasks).
     pub text_mask: Tensor,
+    /// Stage one: (B, N·(3C+1)) point state of the current step.
+    pub points: Option<Tensor>,
 }
 
 /// Transformer outputs the head needs, with the diagnostics parity tests compare.
@@ -739,6 +970,8 @@ pub struct OctoModel {
     encoder_norm: candle_nn::LayerNorm,
     score: ScoreNetwork,
     text_tokens: usize,
+    /// Stage one: `obs_points_projection` and `obs_points_pos_embedding`.
+    points: Option<(Dense, Tensor)>,
 }
 
 impl OctoModel {
@@ -780,6 +1013,14 @@ impl OctoModel {
             .iter()
             .map(|(name, n)| ot.get((1, cfg.max_horizon, *n, d), &format!("readout_{name}_pos_embedding")))
             .collect::<Result<_>>()?;
+        let points = match cfg.points {
+            Some(n) => {
+                let group = format!("obs_{POINTS_TOKENIZER}");
+                let projection = Dense::new(n, d, ot.pp(format!("{group}_projection")))?;
+                Some((projection, ot.get((1, cfg.max_horizon, 1, d), &format!("{group}_pos_embedding"))?))
+            }
+            None => None,
+        };
         let tr = ot.pp("BlockTransformer_0").pp("Transformer_0");
         let blocks = (0..cfg.num_layers)
             .map(|i| EncoderBlock::new(cfg, tr.pp(format!("encoderblock_{i}"))))
@@ -795,6 +1036,7 @@ impl OctoModel {
             encoder_norm: layer_norm(d, tr.pp("encoder_norm"))?,
             score: ScoreNetwork::new(&cfg.head, d, vb.pp(format!("heads_{}", cfg.head.name)).pp("diffusion_model"))?,
             text_tokens,
+            points,
         })
     }
 
@@ -843,9 +1085,9 @@ impl OctoModel {
         let text_mask =
             inp.text_mask.to_dtype(DType::U8)?.reshape((b_sz, 1))?.broadcast_as((b_sz, n_text))?.contiguous()?;
 
-        // Timestep groups: (B, W, n, D) tokens and (B, W, n) masks.
-        let mut step_tokens: Vec<Tensor> = Vec::new();
-        let mut step_masks: Vec<Tensor> = Vec::new();
+        // Timestep groups: (B, W, n, D) tokens and (B, W, n) masks, observation groups in Flax's
+        // sorted-name order.
+        let mut obs: Vec<(String, Tensor, Tensor)> = Vec::new();
         let mut present = Vec::new();
         for (i, tok) in self.image_tokenizers.iter().enumerate() {
             let Some(pixels) = &inp.images[i] else {
@@ -861,9 +1103,23 @@ impl OctoModel {
                 None => Tensor::ones((b_sz, window), DType::U8, &dev)?,
             };
             let m = (tsm.clone() * cam)?.unsqueeze(2)?.broadcast_as((b_sz, window, tok.tokens))?.contiguous()?;
-            step_tokens.push(x);
-            step_masks.push(m);
+            obs.push((self.cfg.image_tokenizers[i].name.clone(), x, m));
         }
+        if let Some((projection, pos)) = &self.points {
+            let state = inp.points.as_ref().ok_or_else(|| candle_core::Error::Msg("octo: no point state".into()))?;
+            let n = state.dim(1)?;
+            // The query describes the current step: earlier steps get a zero state, masked out.
+            let earlier = Tensor::zeros((b_sz, window - 1, n), DType::F32, &dev)?;
+            let seq = Tensor::cat(&[&earlier, &state.unsqueeze(1)?], 1)?.unsqueeze(2)?;
+            let x = projection.forward(&seq)?.broadcast_add(&pos.narrow(1, 0, window)?)?;
+            let last: Vec<u8> = (0..window).map(|w| u8::from(w + 1 == window)).collect();
+            let last = Tensor::from_vec(last, (1, window), &dev)?.broadcast_as((b_sz, window))?;
+            let m = (tsm.clone() * last)?.unsqueeze(2)?.contiguous()?;
+            obs.push((POINTS_TOKENIZER.to_string(), x, m));
+        }
+        obs.sort_by(|a, b| a.0.cmp(&b.0));
+        let (mut step_tokens, mut step_masks): (Vec<Tensor>, Vec<Tensor>) =
+            obs.into_iter().map(|(_, x, m)| (x, m)).unzip();
         if self.cfg.repeat_task_tokens {
             step_tokens.push(text.unsqueeze(1)?.broadcast_as((b_sz, window, n_text, d))?.contiguous()?);
             step_masks.push(text_mask.unsqueeze(1)?.broadcast_as((b_sz, window, n_text))?.contiguous()?);
@@ -895,18 +1151,20 @@ impl OctoModel {
         }
         let rules = Tensor::from_vec(rules.into_iter().map(u8::from).collect::<Vec<_>>(), (1, total, total), &dev)?;
         let mask = rules.broadcast_mul(&key_mask.unsqueeze(1)?)?;
-        let zeros = Tensor::zeros((b_sz, 1, total, total), DType::F32, &dev)?;
-        let neg = Tensor::full(f32::MIN, (b_sz, 1, total, total), &dev)?;
-        let bias = mask.unsqueeze(1)?.where_cond(&zeros, &neg)?;
-
-        let mut xs = xs;
-        for block in &self.blocks {
-            xs = block.forward(&xs, &bias)?;
-        }
-        let xs = self.encoder_norm.forward(&xs)?;
+        let keep = mask.unsqueeze(1)?.contiguous()?;
         let (start, n) = head_readout.ok_or_else(|| candle_core::Error::Msg("octo: head readout missing".into()))?;
-        let steps = xs.narrow(1, n_text, window * per_step)?.reshape((b_sz, window, per_step, d))?;
-        let readout = steps.narrow(2, start, n)?.mean(2)?;
+        // The head reads only the readout tokens: the last block computes just their rows.
+        let rows: Vec<u32> =
+            (0..window).flat_map(|t| (0..n).map(move |j| (n_text + t * per_step + start + j) as u32)).collect();
+        let rows = Tensor::from_vec(rows, window * n, &dev)?;
+        let mut xs = xs;
+        for (i, block) in self.blocks.iter().enumerate() {
+            xs = block.forward(&xs, &keep, (i + 1 == self.blocks.len()).then_some(&rows))?;
+        }
+        if self.blocks.is_empty() {
+            xs = xs.index_select(&rows, 1)?;
+        }
+        let readout = self.encoder_norm.forward(&xs)?.reshape((b_sz, window, n, d))?.mean(2)?;
         Ok(TransformerOutput { readout, attention_mask: mask })
     }
 
