@@ -209,7 +209,10 @@ pub fn sampling(s: Option<pb::Sampling>, field: &str) -> Result<Sampling, ServeE
 
 fn noise(t: pb::Tensor, field: &str) -> Result<Noise, ServeError> {
     let shape: Vec<usize> = t.shape.iter().map(|&d| d as usize).collect();
-    let n: usize = shape.iter().product();
+    // The dims come from the client: a product that overflows is a bad shape, not a panic.
+    let Some(n) = shape.iter().try_fold(1usize, |n, &d| n.checked_mul(d)) else {
+        return Err(ServeError::invalid(format!("{field}.shape"), format!("{shape:?} has too many elements")));
+    };
     if t.values.len() != n {
         return Err(ServeError::invalid(
             format!("{field}.values"),
@@ -435,6 +438,9 @@ mod tests {
         let s =
             pb::Sampling { seed: Some(3), noise: Some(pb::Tensor { shape: vec![3], values: vec![0.0] }), num_steps: 4 };
         assert_eq!(field_of(sampling(Some(s), "sampling").unwrap_err()), "sampling.noise.values");
+        let huge = vec![u32::MAX; 3];
+        let s = pb::Sampling { seed: None, noise: Some(pb::Tensor { shape: huge, values: vec![] }), num_steps: 0 };
+        assert_eq!(field_of(sampling(Some(s), "sampling").unwrap_err()), "sampling.noise.shape");
         let s = pb::Sampling { seed: Some(3), noise: None, num_steps: 4 };
         assert_eq!(
             sampling(Some(s), "sampling").expect("ok"),
