@@ -5,6 +5,10 @@
 //!
 //! `affordance_bench ITERS STAGE2_DIR STAGE1_DIR...` — driven by `tests/bench/affordance/run.sh`.
 
+// The server's allocator (server/src/main.rs), so that this times what is served.
+#[global_allocator]
+static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
 use std::path::PathBuf;
 use std::time::Instant;
 

@@ -5,6 +5,10 @@
 //!
 //!   cargo run --release -p a4a-models --example octo_bench -- DIR [ITERS] [BATCH...]
 
+// The server's allocator (server/src/main.rs), so that this times what is served.
+#[global_allocator]
+static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
 use std::path::PathBuf;
 use std::time::Instant;
 

@@ -5,6 +5,10 @@
 //! milliseconds of `Policy::forward` and, for OpenVLA, decode tokens/s with the KV cache and
 //! with the prefix recomputed at every step.
 
+// The server's allocator (server/src/main.rs), so that this times what is served.
+#[global_allocator]
+static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
 use std::path::PathBuf;
 use std::time::Instant;
 

@@ -3,6 +3,10 @@
 //!
 //!     RAYON_NUM_THREADS=1 cargo run --release -p a4a-models --example pi0_stages -- MODEL_DIR IN.safetensors [ITERS]
 
+// The server's allocator (server/src/main.rs), so that this times what is served.
+#[global_allocator]
+static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
 use std::path::Path;
 use std::time::Instant;
 

@@ -4,6 +4,12 @@ use a4a_server::config::{FileConfig, ServeArgs};
 use anyhow::Context;
 use clap::{Parser, Subcommand};
 
+/// Forwards allocate and free tensors of many megabytes per layer; the system allocator hands
+/// those back to the kernel and page-faults them in again on every call (docs/benchmarks.md).
+#[cfg(feature = "mimalloc")]
+#[global_allocator]
+static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
 mod bench;
 mod convert;
 mod predict;
