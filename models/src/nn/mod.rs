@@ -1,6 +1,7 @@
 //! Building blocks shared by the families (transformer layers, attention with explicit masks,
 //! rotary embeddings, norms, vision towers).
 
+pub mod activation;
 pub mod attention;
 pub mod gemma;
 pub mod llama;

@@ -93,7 +93,7 @@ struct Mlp {
 
 impl Module for Mlp {
     fn forward(&self, xs: &Tensor) -> Result<Tensor> {
-        self.fc2.forward(&self.fc1.forward(xs)?.gelu_erf()?)
+        self.fc2.forward(&super::activation::gelu_erf(&self.fc1.forward(xs)?)?)
     }
 }
 
