@@ -684,10 +684,17 @@ pub fn cosine_betas(steps: usize) -> Vec<f32> {
 // Fused CPU kernels: candle runs gelu and masked softmax as several passes (and tanh through
 // expm1); at Octo's sizes these passes cost as much as the matmuls.
 
-/// Runs `f(row_index, row)` over the rows of `data` on all cores.
+/// Runs `f(row_index, row)` over the rows of `data` on candle's thread count (`RAYON_NUM_THREADS`
+/// or the cores), so that an operator's per-model thread budget holds for these kernels too.
 fn par_rows(data: &mut [f32], row: usize, f: impl Fn(usize, &mut [f32]) + Sync) {
     let rows = data.len() / row.max(1);
-    let threads = std::thread::available_parallelism().map_or(1, |n| n.get()).min(rows.max(1));
+    let threads = candle_core::utils::get_num_threads().min(rows.max(1));
+    if threads <= 1 {
+        for (k, r) in data.chunks_mut(row.max(1)).enumerate() {
+            f(k, r);
+        }
+        return;
+    }
     let per = rows.div_ceil(threads).max(1);
     std::thread::scope(|s| {
         for (c, chunk) in data.chunks_mut(per * row).enumerate() {
