@@ -1,14 +1,22 @@
-//! GELU in its exact (erf) form with an `erf` the compiler can vectorise.
+//! GELU, exact (erf) and tanh forms, with functions the compiler can vectorise.
 //!
 //! candle's CPU `gelu_erf` evaluates a scalar f64 `erf` per element (~25 ns each: 82 ms for the
 //! 2088 × 1536 activations of one OpenVLA ViT MLP at batch 8), a large share of the vision
-//! towers. This kernel evaluates erf in F32 as `x·P(x²)/Q(x²)` on `[-4, 4]` (beyond it erf
-//! rounds to ±1 in F32), with an odd degree-13 numerator and an even degree-8 denominator:
-//! branch-free, so each loop vectorises. Max |Δerf| 4.5e-7 against the exact function; the GELU
-//! it feeds differs from candle's by at most ~3.5e-7·|x| (tested). Other devices and dtypes use
-//! candle's kernel.
+//! towers; its tanh `gelu` calls the scalar libm `tanhf` (through `expm1f`), ~10% of a π0
+//! forward. Both kernels here are branch-free loops over F32:
+//!
+//! - erf as `x·P(x²)/Q(x²)` on `[-4, 4]` (beyond it erf rounds to ±1 in F32), an odd degree-13
+//!   numerator over an even degree-8 denominator: max |Δerf| 4.5e-7 against the exact function;
+//!   the GELU it feeds differs from candle's by at most ~3.5e-7·|x| (tested);
+//! - the tanh form as `0.5x(1 + tanh z) = x·σ(2z)`, z = √(2/π)(x + 0.044715x³), with σ from the
+//!   softmax kernel's exponential of a non-positive argument (~1 ulp), so it never overflows.
+//!
+//! Large tensors are split over candle's thread count. Other devices and dtypes use candle's
+//! kernels.
 
 use candle_core::{CpuStorage, CustomOp1, DType, Layout, Result, Shape, Tensor};
+
+use super::softmax::exp_nonpositive;
 
 /// Numerator coefficients of x, x³, …, x¹³.
 const ERF_P: [f32; 7] =
@@ -33,23 +41,39 @@ fn erf(x: f32) -> f32 {
     (x * p / q).clamp(-1.0, 1.0)
 }
 
-fn gelu_slice(src: &[f32], dst: &mut [f32]) {
+fn gelu_erf_slice(src: &[f32], dst: &mut [f32]) {
     for (d, &x) in dst.iter_mut().zip(src) {
         *d = 0.5 * x * (1.0 + erf(x * std::f32::consts::FRAC_1_SQRT_2));
     }
 }
 
-struct GeluErf;
+fn gelu_tanh_slice(src: &[f32], dst: &mut [f32]) {
+    // 2·√(2/π)
+    const TWO_SQRT_2_OVER_PI: f32 = std::f32::consts::FRAC_2_SQRT_PI * std::f32::consts::SQRT_2;
+    for (d, &x) in dst.iter_mut().zip(src) {
+        let t = TWO_SQRT_2_OVER_PI * (x + 0.044_715 * x * x * x);
+        // σ(t) = 1/(1 + e^-t) for t ≥ 0 and e^t/(1 + e^t) otherwise, both from e^-|t| ≤ 1.
+        let e = exp_nonpositive(-t.abs());
+        let sigma = if t >= 0.0 { 1.0 } else { e } / (1.0 + e);
+        *d = x * sigma;
+    }
+}
 
-impl CustomOp1 for GeluErf {
+/// An element-wise F32 map on CPU.
+struct Gelu {
+    name: &'static str,
+    f: fn(&[f32], &mut [f32]),
+}
+
+impl CustomOp1 for Gelu {
     fn name(&self) -> &'static str {
-        "a4a-gelu-erf"
+        self.name
     }
 
     fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> Result<(CpuStorage, Shape)> {
-        let CpuStorage::F32(src) = storage else { candle_core::bail!("gelu kernel: F32 only") };
+        let CpuStorage::F32(src) = storage else { candle_core::bail!("{}: F32 only", self.name) };
         let Some((start, end)) = layout.contiguous_offsets() else {
-            candle_core::bail!("gelu kernel: input has to be contiguous")
+            candle_core::bail!("{}: input has to be contiguous", self.name)
         };
         let src = &src[start..end];
         let mut dst = vec![0f32; src.len()];
@@ -57,12 +81,12 @@ impl CustomOp1 for GeluErf {
         // (RAYON_NUM_THREADS or the cores), as for its own kernels.
         let threads = candle_core::utils::get_num_threads().min(src.len() / MIN_PER_THREAD).max(1);
         if threads == 1 {
-            gelu_slice(src, &mut dst);
+            (self.f)(src, &mut dst);
         } else {
             let per = src.len().div_ceil(threads);
             std::thread::scope(|s| {
                 for (sc, dc) in src.chunks(per).zip(dst.chunks_mut(per)) {
-                    s.spawn(move || gelu_slice(sc, dc));
+                    s.spawn(move || (self.f)(sc, dc));
                 }
             });
         }
@@ -70,13 +94,19 @@ impl CustomOp1 for GeluErf {
     }
 }
 
+fn apply(xs: &Tensor, op: &Gelu, fallback: impl Fn(&Tensor) -> Result<Tensor>) -> Result<Tensor> {
+    if xs.device().is_cpu() && xs.dtype() == DType::F32 { xs.contiguous()?.apply_op1_no_bwd(op) } else { fallback(xs) }
+}
+
 /// `0.5·x·(1 + erf(x/√2))` (PyTorch's `nn.GELU()`), vectorised for F32 on CPU.
 pub fn gelu_erf(xs: &Tensor) -> Result<Tensor> {
-    if xs.device().is_cpu() && xs.dtype() == DType::F32 {
-        xs.contiguous()?.apply_op1_no_bwd(&GeluErf)
-    } else {
-        xs.gelu_erf()
-    }
+    apply(xs, &Gelu { name: "a4a-gelu-erf", f: gelu_erf_slice }, Tensor::gelu_erf)
+}
+
+/// `0.5·x·(1 + tanh(√(2/π)(x + 0.044715x³)))` (`gelu_pytorch_tanh`, flax's default
+/// `nn.gelu`), vectorised for F32 on CPU.
+pub fn gelu_tanh(xs: &Tensor) -> Result<Tensor> {
+    apply(xs, &Gelu { name: "a4a-gelu-tanh", f: gelu_tanh_slice }, Tensor::gelu)
 }
 
 #[cfg(test)]
@@ -115,6 +145,33 @@ mod tests {
         assert!(excess(&xs)? <= 0.0);
         let small = Tensor::new(&[-40f32, -6., -1.5, 0.0, 0.3, 2.0, 40.0], &dev)?;
         assert!(excess(&small)? <= 0.0);
+        Ok(())
+    }
+
+    #[test]
+    fn gelu_tanh_matches_the_f64_formula() -> Result<()> {
+        let dev = Device::Cpu;
+        let xs = (Tensor::randn(0f32, 3., (300, 512), &dev)?).t()?;
+        let small = Tensor::new(&[-60f32, -9., -3., -0.5, 0.0, 1e-3, 0.7, 4.0, 60.0], &dev)?;
+        for t in [xs, small] {
+            let got = gelu_tanh(&t)?.flatten_all()?.to_vec1::<f32>()?;
+            let x = t.flatten_all()?.to_vec1::<f32>()?;
+            for (&x, &g) in x.iter().zip(&got) {
+                let x64 = f64::from(x);
+                // x·σ(2z): the same function without 1 + tanh's cancellation for x ≪ 0.
+                let z = (2.0 / std::f64::consts::PI).sqrt() * (x64 + 0.044715 * x64.powi(3));
+                let want = x64 / (1.0 + (-2.0 * z).exp());
+                // For x < 0, σ(2z) ≈ e^{2z} turns the F32 rounding of 2z (a few ulps of it, from
+                // the cubic) into that many ulps times |2z| of the result.
+                let ulps = 4.0 + 6.0 * z.abs();
+                let tol = ulps * f64::from(f32::EPSILON) * want.abs() + 1e-30; // + flushed underflow
+                assert!(
+                    (f64::from(g) - want).abs() <= tol,
+                    "x {x}: {g} vs {want}, {} ulp",
+                    (f64::from(g) - want).abs() / (f64::from(f32::EPSILON) * want.abs())
+                );
+            }
+        }
         Ok(())
     }
 }

@@ -9,6 +9,7 @@
 use candle_core::{D, Device, Result, Tensor};
 use candle_nn::{Linear, Module, VarBuilder, linear, linear_no_bias};
 
+use super::activation::gelu_tanh;
 use super::attention::attention;
 use super::rope::{self, RotaryEmbedding};
 
@@ -168,8 +169,8 @@ impl Mlp {
 
 impl Module for Mlp {
     fn forward(&self, xs: &Tensor) -> Result<Tensor> {
-        // gelu_pytorch_tanh: candle's `gelu` is the tanh approximation.
-        let gate = self.gate_proj.forward(xs)?.gelu()?;
+        // gelu_pytorch_tanh.
+        let gate = gelu_tanh(&self.gate_proj.forward(xs)?)?;
         self.down_proj.forward(&(gate * self.up_proj.forward(xs)?)?)
     }
 }

@@ -18,6 +18,7 @@ use candle_nn::VarBuilder;
 use serde::Deserialize;
 use serde_json::Value;
 
+use super::activation::gelu_tanh;
 use super::t5::T5Encoder;
 
 /// Epsilon of Flax's LayerNorm and GroupNorm defaults.
@@ -594,7 +595,7 @@ impl EncoderBlock {
         let o = w.matmul(&v)?.transpose(1, 2)?.reshape((b_sz * n, self.num_heads * self.head_dim))?;
         let o = o.matmul(&self.out_kernel)?.broadcast_add(&self.out_bias)?.reshape((b_sz, n, d))?;
         let xs = (residual + o)?;
-        let y = self.mlp1.forward(&gelu(&self.mlp0.forward(&self.ln1.forward(&xs)?)?)?)?;
+        let y = self.mlp1.forward(&gelu_tanh(&self.mlp0.forward(&self.ln1.forward(&xs)?)?)?)?;
         xs + y
     }
 }
@@ -681,8 +682,8 @@ pub fn cosine_betas(steps: usize) -> Vec<f32> {
 }
 
 // ---------------------------------------------------------------------------------------------
-// Fused CPU kernels: candle runs gelu and masked softmax as several passes (and tanh through
-// expm1); at Octo's sizes these passes cost as much as the matmuls.
+// Fused CPU kernels: candle runs masked softmax and conv bias + GroupNorm + ReLU as several
+// passes; at Octo's sizes these passes cost as much as the matmuls (GELU: nn/activation.rs).
 
 /// Runs `f(row_index, row)` over the rows of `data` on candle's thread count (`RAYON_NUM_THREADS`
 /// or the cores), so that an operator's per-model thread budget holds for these kernels too.
@@ -712,41 +713,6 @@ fn cpu_f32<'a>(s: &'a candle_core::CpuStorage, l: &candle_core::Layout, op: &str
     match (s, l.contiguous_offsets()) {
         (candle_core::CpuStorage::F32(v), Some((a, b))) => Ok(&v[a..b]),
         _ => candle_core::bail!("{op}: needs a contiguous f32 tensor"),
-    }
-}
-
-/// GELU, tanh form: `0.5x(1 + tanh(z)) = x·sigmoid(2z)`, z = √(2/π)(x + 0.044715x³).
-struct GeluTanh;
-
-impl candle_core::CustomOp1 for GeluTanh {
-    fn name(&self) -> &'static str {
-        "octo-gelu-tanh"
-    }
-
-    fn cpu_fwd(
-        &self,
-        s: &candle_core::CpuStorage,
-        l: &candle_core::Layout,
-    ) -> Result<(candle_core::CpuStorage, candle_core::Shape)> {
-        const TWO_SQRT_2_OVER_PI: f32 = 2.0 * std::f32::consts::FRAC_2_SQRT_PI * std::f32::consts::FRAC_1_SQRT_2;
-        let src = cpu_f32(s, l, self.name())?;
-        let mut out = src.to_vec();
-        let row = out.len().div_ceil(64).max(1);
-        par_rows(&mut out, row, |_, r| {
-            for v in r.iter_mut() {
-                let x = *v;
-                *v = x / (1.0 + (-TWO_SQRT_2_OVER_PI * (x + 0.044_715 * x * x * x)).exp());
-            }
-        });
-        Ok((candle_core::CpuStorage::F32(out), l.shape().clone()))
-    }
-}
-
-fn gelu(xs: &Tensor) -> Result<Tensor> {
-    if xs.device().is_cpu() && xs.dtype() == DType::F32 {
-        xs.contiguous()?.apply_op1_no_bwd(&GeluTanh)
-    } else {
-        xs.gelu()
     }
 }
 

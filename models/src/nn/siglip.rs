@@ -7,6 +7,7 @@
 use candle_core::{Result, Tensor};
 use candle_nn::{LayerNorm, Linear, Module, VarBuilder, layer_norm, linear};
 
+use super::activation::gelu_tanh;
 use super::attention::attention;
 
 /// Sizes of a SigLIP tower (read from tensor shapes by the families that use it).
@@ -134,7 +135,7 @@ impl EncoderLayer {
 impl Module for EncoderLayer {
     fn forward(&self, xs: &Tensor) -> Result<Tensor> {
         let xs = (xs + self.self_attn.forward(&self.layer_norm1.forward(xs)?)?)?;
-        let h = self.fc1.forward(&self.layer_norm2.forward(&xs)?)?.gelu()?;
+        let h = gelu_tanh(&self.fc1.forward(&self.layer_norm2.forward(&xs)?)?)?;
         xs + self.fc2.forward(&h)?
     }
 }

@@ -20,7 +20,7 @@ const LANES: usize = 16;
 
 /// `exp(x)` for `x <= 0`, ~1 ulp; 0 below [`EXP_MIN`].
 #[inline(always)]
-fn exp_nonpositive(x: f32) -> f32 {
+pub(crate) fn exp_nonpositive(x: f32) -> f32 {
     let xc = x.max(EXP_MIN);
     let n = (xc * LOG2_E + ROUND_MAGIC) - ROUND_MAGIC;
     let r = (xc - n * LN2_HI) - n * LN2_LO;
