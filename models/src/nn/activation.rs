@@ -16,6 +16,7 @@
 
 use candle_core::{CpuStorage, CustomOp1, DType, Layout, Result, Shape, Tensor};
 
+use super::cpu::{contiguous_f32, par_rows};
 use super::softmax::exp_nonpositive;
 
 /// Numerator coefficients of x, x³, …, x¹³.
@@ -23,7 +24,8 @@ const ERF_P: [f32; 7] =
     [-1.609_603_3e-2, -2.954_6e-3, -7.349_906_3e-4, -5.692_506_4e-5, -2.101_024e-6, 2.770_681_4e-8, -2.726_142_3e-10];
 /// Denominator coefficients of 1, x², …, x⁸.
 const ERF_Q: [f32; 5] = [-1.426_473_9e-2, -7.373_329_2e-3, -1.682_827e-3, -2.133_740_6e-4, -1.456_607_2e-5];
-/// Elements per thread below which splitting the work costs more than it saves.
+/// Elements per thread below which splitting the work costs more than it saves (the split's
+/// unit: a tensor of fewer elements runs inline).
 const MIN_PER_THREAD: usize = 1 << 15;
 
 #[inline(always)]
@@ -41,28 +43,30 @@ fn erf(x: f32) -> f32 {
     (x * p / q).clamp(-1.0, 1.0)
 }
 
-fn gelu_erf_slice(src: &[f32], dst: &mut [f32]) {
-    for (d, &x) in dst.iter_mut().zip(src) {
-        *d = 0.5 * x * (1.0 + erf(x * std::f32::consts::FRAC_1_SQRT_2));
+fn gelu_erf_in_place(xs: &mut [f32]) {
+    for v in xs {
+        let x = *v;
+        *v = 0.5 * x * (1.0 + erf(x * std::f32::consts::FRAC_1_SQRT_2));
     }
 }
 
-fn gelu_tanh_slice(src: &[f32], dst: &mut [f32]) {
+fn gelu_tanh_in_place(xs: &mut [f32]) {
     // 2·√(2/π)
     const TWO_SQRT_2_OVER_PI: f32 = std::f32::consts::FRAC_2_SQRT_PI * std::f32::consts::SQRT_2;
-    for (d, &x) in dst.iter_mut().zip(src) {
+    for v in xs {
+        let x = *v;
         let t = TWO_SQRT_2_OVER_PI * (x + 0.044_715 * x * x * x);
         // σ(t) = 1/(1 + e^-t) for t ≥ 0 and e^t/(1 + e^t) otherwise, both from e^-|t| ≤ 1.
         let e = exp_nonpositive(-t.abs());
         let sigma = if t >= 0.0 { 1.0 } else { e } / (1.0 + e);
-        *d = x * sigma;
+        *v = x * sigma;
     }
 }
 
 /// An element-wise F32 map on CPU.
 struct Gelu {
     name: &'static str,
-    f: fn(&[f32], &mut [f32]),
+    f: fn(&mut [f32]),
 }
 
 impl CustomOp1 for Gelu {
@@ -71,26 +75,10 @@ impl CustomOp1 for Gelu {
     }
 
     fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> Result<(CpuStorage, Shape)> {
-        let CpuStorage::F32(src) = storage else { candle_core::bail!("{}: F32 only", self.name) };
-        let Some((start, end)) = layout.contiguous_offsets() else {
-            candle_core::bail!("{}: input has to be contiguous", self.name)
-        };
-        let src = &src[start..end];
-        let mut dst = vec![0f32; src.len()];
-        // Element-wise, so the split never changes a value; the thread count is candle's
-        // (RAYON_NUM_THREADS or the cores), as for its own kernels.
-        let threads = candle_core::utils::get_num_threads().min(src.len() / MIN_PER_THREAD).max(1);
-        if threads == 1 {
-            (self.f)(src, &mut dst);
-        } else {
-            let per = src.len().div_ceil(threads);
-            std::thread::scope(|s| {
-                for (sc, dc) in src.chunks(per).zip(dst.chunks_mut(per)) {
-                    s.spawn(move || (self.f)(sc, dc));
-                }
-            });
-        }
-        Ok((CpuStorage::F32(dst), layout.shape().clone()))
+        let mut out = contiguous_f32(storage, layout, self.name)?.to_vec();
+        // Element-wise, so the split never changes a value.
+        par_rows(&mut out, MIN_PER_THREAD, |_, chunk| (self.f)(chunk));
+        Ok((CpuStorage::F32(out), layout.shape().clone()))
     }
 }
 
@@ -100,13 +88,13 @@ fn apply(xs: &Tensor, op: &Gelu, fallback: impl Fn(&Tensor) -> Result<Tensor>) -
 
 /// `0.5·x·(1 + erf(x/√2))` (PyTorch's `nn.GELU()`), vectorised for F32 on CPU.
 pub fn gelu_erf(xs: &Tensor) -> Result<Tensor> {
-    apply(xs, &Gelu { name: "a4a-gelu-erf", f: gelu_erf_slice }, Tensor::gelu_erf)
+    apply(xs, &Gelu { name: "a4a-gelu-erf", f: gelu_erf_in_place }, Tensor::gelu_erf)
 }
 
 /// `0.5·x·(1 + tanh(√(2/π)(x + 0.044715x³)))` (`gelu_pytorch_tanh`, flax's default
 /// `nn.gelu`), vectorised for F32 on CPU.
 pub fn gelu_tanh(xs: &Tensor) -> Result<Tensor> {
-    apply(xs, &Gelu { name: "a4a-gelu-tanh", f: gelu_tanh_slice }, Tensor::gelu)
+    apply(xs, &Gelu { name: "a4a-gelu-tanh", f: gelu_tanh_in_place }, Tensor::gelu)
 }
 
 #[cfg(test)]

@@ -3,6 +3,7 @@
 
 pub mod activation;
 pub mod attention;
+mod cpu;
 pub mod gemma;
 pub mod llama;
 pub mod octo;

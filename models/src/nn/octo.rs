@@ -19,6 +19,7 @@ use serde::Deserialize;
 use serde_json::Value;
 
 use super::activation::gelu_tanh;
+use super::cpu::{contiguous_f32, par_rows};
 use super::t5::T5Encoder;
 
 /// Epsilon of Flax's LayerNorm and GroupNorm defaults.
@@ -413,7 +414,7 @@ impl candle_core::CustomOp1 for ConvBiasGroupNormRelu {
         s: &candle_core::CpuStorage,
         l: &candle_core::Layout,
     ) -> Result<(candle_core::CpuStorage, candle_core::Shape)> {
-        let src = cpu_f32(s, l, self.name())?;
+        let src = contiguous_f32(s, l, self.name())?;
         let (_, c, h, w) = l.shape().dims4()?;
         if c != self.scale.len() || c % self.groups != 0 {
             candle_core::bail!("{}: {c} channels for {} groups of {}", self.name(), self.groups, self.scale.len());
@@ -685,37 +686,6 @@ pub fn cosine_betas(steps: usize) -> Vec<f32> {
 // Fused CPU kernels: candle runs masked softmax and conv bias + GroupNorm + ReLU as several
 // passes; at Octo's sizes these passes cost as much as the matmuls (GELU: nn/activation.rs).
 
-/// Runs `f(row_index, row)` over the rows of `data` on candle's thread count (`RAYON_NUM_THREADS`
-/// or the cores), so that an operator's per-model thread budget holds for these kernels too.
-fn par_rows(data: &mut [f32], row: usize, f: impl Fn(usize, &mut [f32]) + Sync) {
-    let rows = data.len() / row.max(1);
-    let threads = candle_core::utils::get_num_threads().min(rows.max(1));
-    if threads <= 1 {
-        for (k, r) in data.chunks_mut(row.max(1)).enumerate() {
-            f(k, r);
-        }
-        return;
-    }
-    let per = rows.div_ceil(threads).max(1);
-    std::thread::scope(|s| {
-        for (c, chunk) in data.chunks_mut(per * row).enumerate() {
-            let f = &f;
-            s.spawn(move || {
-                for (k, r) in chunk.chunks_mut(row).enumerate() {
-                    f(c * per + k, r);
-                }
-            });
-        }
-    });
-}
-
-fn cpu_f32<'a>(s: &'a candle_core::CpuStorage, l: &candle_core::Layout, op: &str) -> Result<&'a [f32]> {
-    match (s, l.contiguous_offsets()) {
-        (candle_core::CpuStorage::F32(v), Some((a, b))) => Ok(&v[a..b]),
-        _ => candle_core::bail!("{op}: needs a contiguous f32 tensor"),
-    }
-}
-
 /// `softmax(where(keep, logits, f32::MIN))` over the last dim (flax's masked attention), with
 /// logits (B, H, Lq, Lk) and keep (B, 1, Lq, Lk) u8.
 struct MaskedSoftmax;
@@ -732,7 +702,7 @@ impl candle_core::CustomOp2 for MaskedSoftmax {
         s2: &candle_core::CpuStorage,
         l2: &candle_core::Layout,
     ) -> Result<(candle_core::CpuStorage, candle_core::Shape)> {
-        let logits = cpu_f32(s1, l1, self.name())?;
+        let logits = contiguous_f32(s1, l1, self.name())?;
         let keep = match (s2, l2.contiguous_offsets()) {
             (candle_core::CpuStorage::U8(v), Some((a, b))) => &v[a..b],
             _ => candle_core::bail!("{}: keep must be a contiguous u8 tensor", self.name()),

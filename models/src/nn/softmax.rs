@@ -7,6 +7,8 @@
 
 use candle_core::{CpuStorage, CustomOp1, DType, Layout, Result, Shape, Tensor};
 
+use super::cpu::contiguous_f32;
+
 /// Below this, `exp` underflows F32's normal range; the result is flushed to 0, so masked
 /// logits (-2.38e38) still get exactly zero weight.
 const EXP_MIN: f32 = -87.336_54;
@@ -79,11 +81,7 @@ impl CustomOp1 for SoftmaxLastDim {
     }
 
     fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> Result<(CpuStorage, Shape)> {
-        let CpuStorage::F32(src) = storage else { candle_core::bail!("softmax kernel: F32 only") };
-        let Some((start, end)) = layout.contiguous_offsets() else {
-            candle_core::bail!("softmax kernel: input has to be contiguous")
-        };
-        let src = &src[start..end];
+        let src = contiguous_f32(storage, layout, self.name())?;
         let dim = layout.shape().dims().last().copied().unwrap_or(1).max(1);
         let mut dst = vec![0f32; src.len()];
         for (s, d) in src.chunks_exact(dim).zip(dst.chunks_exact_mut(dim)) {
