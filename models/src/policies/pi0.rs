@@ -849,15 +849,8 @@ impl Pi0Policy {
         let weights = Weights::open(&safetensors_files(dir, "model")?)?;
         let model = Pi0Model::load_with(&config, &interfaces, &weights, device)?;
 
-        let (normalizer, max_length_step) = match dir.join(PREPROCESSOR_FILE).is_file() {
-            true => {
-                let pre = Pipeline::read(dir, PREPROCESSOR_FILE)?;
-                if pre.enabled("relative_actions_processor") {
-                    return Err(PolicyError::checkpoint(
-                        dir.join(PREPROCESSOR_FILE),
-                        "relative actions are not supported",
-                    ));
-                }
+        let (normalizer, max_length_step) = match read_pipeline(dir, PREPROCESSOR_FILE, "relative_actions_processor")? {
+            Some(pre) => {
                 let n = Normalizer::from_pipeline(dir, PREPROCESSOR_FILE, &pre, "normalizer_processor")?;
                 let len = pre
                     .step("tokenizer_processor")
@@ -866,23 +859,14 @@ impl Pi0Policy {
                     .map(|v| v as usize);
                 (n, len)
             }
-            false => {
+            None => {
                 tracing::warn!(dir = %dir.display(), "no {PREPROCESSOR_FILE}: state is used unnormalised");
                 (Normalizer::default(), None)
             }
         };
-        let unnormalizer = match dir.join(POSTPROCESSOR_FILE).is_file() {
-            true => {
-                let post = Pipeline::read(dir, POSTPROCESSOR_FILE)?;
-                if post.enabled("absolute_actions_processor") {
-                    return Err(PolicyError::checkpoint(
-                        dir.join(POSTPROCESSOR_FILE),
-                        "relative actions are not supported",
-                    ));
-                }
-                Normalizer::from_pipeline(dir, POSTPROCESSOR_FILE, &post, "unnormalizer_processor")?
-            }
-            false => {
+        let unnormalizer = match read_pipeline(dir, POSTPROCESSOR_FILE, "absolute_actions_processor")? {
+            Some(post) => Normalizer::from_pipeline(dir, POSTPROCESSOR_FILE, &post, "unnormalizer_processor")?,
+            None => {
                 tracing::warn!(dir = %dir.display(), "no {POSTPROCESSOR_FILE}: actions are returned normalised");
                 Normalizer::default()
             }
@@ -1268,6 +1252,18 @@ impl Policy for Pi0Policy {
     }
 }
 
+/// Processor file `file` of `dir` if it exists; refused when it enables `relative_step` (the
+/// relative-action steps, which a4a does not implement).
+fn read_pipeline(dir: &Path, file: &str, relative_step: &str) -> Result<Option<Pipeline>> {
+    if !dir.join(file).is_file() {
+        return Ok(None);
+    }
+    let pipeline = Pipeline::read(dir, file)?;
+    if pipeline.enabled(relative_step) {
+        return Err(PolicyError::checkpoint(dir.join(file), "relative actions are not supported"));
+    }
+    Ok(Some(pipeline))
+}
 #[cfg(test)]
 mod tests {
     use super::*;
