@@ -23,14 +23,43 @@ fn fixture(name: &str) -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("../fixtures/affordance").join(name)
 }
 
-fn transfer(name: &str, tag: &str) -> Result<PathBuf> {
-    let out = std::env::temp_dir().join(format!("a4a-transfer-it-{}-{tag}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&out);
+/// A scratch path under the temp dir, removed when dropped (also when a test fails).
+struct Scratch(PathBuf);
+
+impl Scratch {
+    fn new(tag: &str) -> Scratch {
+        let path = std::env::temp_dir().join(format!("a4a-transfer-it-{}-{tag}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&path);
+        Scratch(path)
+    }
+}
+
+impl Drop for Scratch {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_dir_all(&self.0).or_else(|_| std::fs::remove_file(&self.0));
+    }
+}
+
+impl AsRef<Path> for Scratch {
+    fn as_ref(&self) -> &Path {
+        &self.0
+    }
+}
+
+impl std::ops::Deref for Scratch {
+    type Target = Path;
+    fn deref(&self) -> &Path {
+        &self.0
+    }
+}
+
+fn transfer(name: &str, tag: &str) -> Result<Scratch> {
+    let out = Scratch::new(tag);
     let status = Command::new(env!("CARGO_BIN_EXE_a4a-server"))
         .args(["transfer", "--from"])
         .arg(fixture(name))
         .arg("--to")
-        .arg(&out)
+        .arg(&*out)
         .env("RUST_LOG", "warn")
         .status()?;
     ensure!(status.success(), "transfer failed: {status}");
@@ -80,7 +109,6 @@ fn transferred_openvla_serves_as_stage_two() -> Result<()> {
     let config: Value = serde_json::from_str(&std::fs::read_to_string(out.join("config.json"))?)?;
     assert!(config.get("a4a").is_none());
     check_stage_two("openvla_stage1", &out)?;
-    std::fs::remove_dir_all(&out).ok();
     Ok(())
 }
 
@@ -94,22 +122,17 @@ fn transferred_oft_is_the_backbone_without_point_interfaces() -> Result<()> {
     assert!(names.contains(&"dataset_statistics.json".to_string()) && names.contains(&"tokenizer.json".to_string()));
     // OFT's finetuning adds the proprio projector and action head; until then it is an OpenVLA.
     check_stage_two("oft_stage1", &out)?;
-    std::fs::remove_dir_all(&out).ok();
     Ok(())
 }
 
-/// π0 / π0.5: lerobot's pipeline on the transferred directory (fresh interfaces from seed 0).
-fn check_lerobot(variant: &str, family: Family) -> Result<()> {
-    let name = format!("{variant}_stage1");
-    let out = transfer(&name, variant)?;
-    let policy = a4a_models::load(&out, &LoadOptions::default())?;
+/// Loads the transferred directory `out` as a `family` action model, runs the recorded
+/// `<name>.stage2` batch and returns the largest |Δaction| against the reference's.
+fn stage_two_action_diff(out: &Path, name: &str, family: Family, opts: &BatchOptions) -> Result<f32> {
+    let policy = a4a_models::load(out, &LoadOptions::default())?;
     assert_eq!((policy.spec().family, policy.spec().stage), (family, Stage::Action));
     let cases = fixture("cases");
-    let requests = batch_io::read_requests(
-        &cases.join(format!("{name}.stage2.in.safetensors")),
-        policy.as_ref(),
-        &BatchOptions::default(),
-    )?;
+    let requests =
+        batch_io::read_requests(&cases.join(format!("{name}.stage2.in.safetensors")), policy.as_ref(), opts)?;
     let outputs = Device::Cpu.with_context(|| batch_io::run_requests(policy.as_ref(), &requests))?;
     let expected =
         candle_core::safetensors::load(cases.join(format!("{name}.stage2.expected.safetensors")), &Device::Cpu)?;
@@ -123,9 +146,15 @@ fn check_lerobot(variant: &str, family: Family) -> Result<()> {
         .collect::<Result<Vec<_>>>()?
         .concat();
     assert_eq!(got.len(), want.len());
-    let d = got.iter().zip(&want).map(|(x, y)| (x - y).abs()).fold(0.0, f32::max);
+    Ok(got.iter().zip(&want).map(|(x, y)| (x - y).abs()).fold(0.0, f32::max))
+}
+
+/// π0 / π0.5: lerobot's pipeline on the transferred directory (fresh interfaces from seed 0).
+fn check_lerobot(variant: &str, family: Family) -> Result<()> {
+    let name = format!("{variant}_stage1");
+    let out = transfer(&name, variant)?;
+    let d = stage_two_action_diff(&out, &name, family, &BatchOptions::default())?;
     assert!(d < TOL, "{name}: stage-two actions differ from lerobot's by {d}");
-    std::fs::remove_dir_all(&out).ok();
     Ok(())
 }
 
@@ -144,33 +173,16 @@ fn transferred_pi05_serves_as_stage_two() -> Result<()> {
 #[test]
 fn transferred_octo_serves_as_stage_two() -> Result<()> {
     let out = transfer("octo_stage1", "octo")?;
-    let policy = a4a_models::load(&out, &LoadOptions::default())?;
-    assert_eq!((policy.spec().family, policy.spec().stage), (Family::Octo, Stage::Action));
-    let cases = fixture("cases");
     let opts = BatchOptions { unnorm_key: Some("bridge_dataset".into()), ..Default::default() };
-    let requests = batch_io::read_requests(&cases.join("octo_stage1.stage2.in.safetensors"), policy.as_ref(), &opts)?;
-    let outputs = Device::Cpu.with_context(|| batch_io::run_requests(policy.as_ref(), &requests))?;
-    let expected = candle_core::safetensors::load(cases.join("octo_stage1.stage2.expected.safetensors"), &Device::Cpu)?;
-    let want: Vec<f32> = expected.get("action").context("action")?.flatten_all()?.to_vec1()?;
-    let got: Vec<f32> = outputs
-        .iter()
-        .map(|o| match o {
-            Output::Actions(a) => Ok(a.values.clone()),
-            other => bail!("expected actions, got {other:?}"),
-        })
-        .collect::<Result<Vec<_>>>()?
-        .concat();
-    assert_eq!(got.len(), want.len());
-    let d = got.iter().zip(&want).map(|(x, y)| (x - y).abs()).fold(0.0, f32::max);
+    let d = stage_two_action_diff(&out, "octo_stage1", Family::Octo, &opts)?;
     assert!(d < UNTRAINED_OCTO_TOL, "octo stage-two actions differ from octo's by {d}");
-    std::fs::remove_dir_all(&out).ok();
     Ok(())
 }
 
 /// The offline runner on a stage-one case writes the reference's tracks.
 #[test]
 fn predict_writes_tracks_for_stage_one() -> Result<()> {
-    let out = std::env::temp_dir().join(format!("a4a-predict-it-{}.safetensors", std::process::id()));
+    let out = Scratch::new("predict.safetensors");
     let cases = fixture("cases");
     let status = Command::new(env!("CARGO_BIN_EXE_a4a-server"))
         .args(["predict", "--model"])
@@ -178,11 +190,11 @@ fn predict_writes_tracks_for_stage_one() -> Result<()> {
         .arg("--inputs")
         .arg(cases.join("pi0_stage1.in.safetensors"))
         .arg("--out")
-        .arg(&out)
+        .arg(&*out)
         .env("RUST_LOG", "warn")
         .status()?;
     ensure!(status.success(), "predict failed: {status}");
-    let got = candle_core::safetensors::load(&out, &Device::Cpu)?;
+    let got = candle_core::safetensors::load(&*out, &Device::Cpu)?;
     let want = candle_core::safetensors::load(cases.join("pi0_stage1.expected.safetensors"), &Device::Cpu)?;
     for key in ["tracks", "tracks_valid"] {
         let (g, w) = (got.get(key).context("output")?, want.get(key).context("expected")?);
@@ -194,20 +206,18 @@ fn predict_writes_tracks_for_stage_one() -> Result<()> {
             .to_scalar::<f32>()?;
         assert!(d < TOL, "{key} differs by {d}");
     }
-    std::fs::remove_file(&out).ok();
     Ok(())
 }
 
 #[test]
 fn transfer_refuses_stage_two_directories() -> Result<()> {
-    let out = std::env::temp_dir().join(format!("a4a-transfer-it-{}-refuse", std::process::id()));
-    let _ = std::fs::remove_dir_all(&out);
+    let out = Scratch::new("refuse");
     let from = Path::new(env!("CARGO_MANIFEST_DIR")).join("../fixtures/openvla/openvla_tiny");
     let output = Command::new(env!("CARGO_BIN_EXE_a4a-server"))
         .args(["transfer", "--from"])
         .arg(&from)
         .arg("--to")
-        .arg(&out)
+        .arg(&*out)
         .output()?;
     assert!(!output.status.success());
     let stderr = String::from_utf8_lossy(&output.stderr);
