@@ -120,21 +120,24 @@ async fn jobs_with_different_batch_keys_run_apart() {
     server.shutdown().await.unwrap();
 }
 
+/// `client.predict("m", obs(tag, ..))` as a task, to hold a request in flight.
+fn spawn_predict(
+    client: &a4a_client::Client,
+    tag: &str,
+) -> tokio::task::JoinHandle<a4a_client::Result<a4a_client::ActionChunk>> {
+    let (c, o) = (client.clone(), obs(tag, 1, [0.0; 3]));
+    tokio::spawn(async move { c.predict("m", o).await })
+}
+
 #[tokio::test]
 async fn a_full_queue_answers_resource_exhausted() {
     let double = Arc::new(Double::action());
     let (server, client) = serve(vec![model("m", double.clone(), limits(1, 0, 1))]).await;
     wait_serving(server.local_addr(), "m").await;
     double.gate.close();
-    let first = tokio::spawn({
-        let c = client.clone();
-        async move { c.predict("m", obs("first", 1, [0.0; 3])).await }
-    });
+    let first = spawn_predict(&client, "first");
     double.gate.wait_entered(2).await;
-    let second = tokio::spawn({
-        let c = client.clone();
-        async move { c.predict("m", obs("second", 1, [0.0; 3])).await }
-    });
+    let second = spawn_predict(&client, "second");
     wait_depth(&server, "m", 1).await;
     let third = client.predict("m", obs("third", 1, [0.0; 3])).await.unwrap_err();
     assert_eq!(third.code(), Some(Code::ResourceExhausted), "{third}");
@@ -152,10 +155,7 @@ async fn a_cancelled_request_never_reaches_the_model() {
     let (server, client) = serve(vec![model("m", double.clone(), limits(4, 0, 8))]).await;
     wait_serving(server.local_addr(), "m").await;
     double.gate.close();
-    let first = tokio::spawn({
-        let c = client.clone();
-        async move { c.predict("m", obs("first", 1, [0.0; 3])).await }
-    });
+    let first = spawn_predict(&client, "first");
     double.gate.wait_entered(2).await;
     // The caller gives up while its job waits behind the running batch.
     let gave_up = tokio::time::timeout(Duration::from_millis(200), client.predict("m", obs("cancelled", 1, [0.0; 3])));
@@ -177,10 +177,7 @@ async fn a_request_past_its_deadline_is_skipped_with_deadline_exceeded() {
     let (server, client) = serve(vec![model("m", double.clone(), limits(4, 0, 8))]).await;
     wait_serving(server.local_addr(), "m").await;
     double.gate.close();
-    let first = tokio::spawn({
-        let c = client.clone();
-        async move { c.predict("m", obs("first", 1, [0.0; 3])).await }
-    });
+    let first = spawn_predict(&client, "first");
     double.gate.wait_entered(2).await;
     let opts = PredictOptions { timeout: Some(Duration::from_millis(150)), ..Default::default() };
     // A stream's deadline is the server's to enforce (the transport only times the headers).
@@ -271,10 +268,7 @@ async fn shutdown_finishes_in_flight_work_and_refuses_new_calls() {
     let (server, client) = serve_with(vec![model("m", double.clone(), limits(4, 0, 8))], options).await;
     wait_serving(server.local_addr(), "m").await;
     double.gate.close();
-    let in_flight = tokio::spawn({
-        let c = client.clone();
-        async move { c.predict("m", obs("in-flight", 1, [0.0; 3])).await }
-    });
+    let in_flight = spawn_predict(&client, "in-flight");
     double.gate.wait_entered(2).await;
     let addr = server.local_addr();
     let stopping = tokio::spawn(server.shutdown());
