@@ -7,8 +7,8 @@ use std::sync::Arc;
 use tokio::runtime::Runtime;
 
 use crate::{
-    ActionChunk, Affordance, AffordanceOptions, ClientError, ModelInfo, Observation, PointQuery, PredictOptions,
-    Prediction, Result, StreamEvent,
+    ActionChunk, Affordance, AffordanceOptions, ClientError, ConnectOptions, ModelInfo, Observation, PointQuery,
+    PredictOptions, Prediction, Result, StreamEvent,
 };
 
 /// A blocking client. Clones share the connection and the runtime.
@@ -21,13 +21,18 @@ pub struct Client {
 impl Client {
     /// Connects to `endpoint` (see [`crate::Client::connect`]).
     pub fn connect(endpoint: impl Into<String>) -> Result<Self> {
+        Self::connect_with(endpoint, &ConnectOptions::default())
+    }
+
+    /// Connects with TLS and/or a bearer token (see [`crate::Client::connect_with`]).
+    pub fn connect_with(endpoint: impl Into<String>, options: &ConnectOptions) -> Result<Self> {
         let runtime = tokio::runtime::Builder::new_multi_thread()
             .worker_threads(1)
             .thread_name("a4a-client")
             .enable_all()
             .build()
             .map_err(ClientError::Runtime)?;
-        let inner = runtime.block_on(crate::Client::connect(endpoint))?;
+        let inner = runtime.block_on(crate::Client::connect_with(endpoint, options))?;
         Ok(Client { inner, runtime: Arc::new(runtime) })
     }
 

@@ -17,6 +17,19 @@
 //! [`ActionQueue`] turns chunks into one action per control tick; [`Client::predict_affordance`]
 //! asks a stage-one model for point tracks and fitted rigid motions; [`blocking::Client`] wraps
 //! everything for callers without an async runtime.
+//!
+//! A server with TLS and bearer tokens takes [`ConnectOptions`]:
+//!
+//! ```no_run
+//! # async fn run() -> Result<(), a4a_client::ClientError> {
+//! use a4a_client::{Client, ConnectOptions};
+//! let options = ConnectOptions::new()
+//!     .ca_certificate(std::fs::read("ca.pem").unwrap())
+//!     .client_identity(std::fs::read("robot.pem").unwrap(), std::fs::read("robot.key").unwrap())
+//!     .bearer_token(std::env::var("A4A_TOKEN").unwrap());
+//! let client = Client::connect_with("https://policy.lab:50051", &options).await?;
+//! # Ok(()) }
+//! ```
 
 use std::collections::VecDeque;
 use std::io::Cursor;
@@ -24,7 +37,9 @@ use std::time::Duration;
 
 use a4a_proto::v1 as pb;
 use a4a_proto::v1::policy_service_client::PolicyServiceClient;
-use tonic::transport::{Channel, Endpoint};
+use tonic::metadata::AsciiMetadataValue;
+use tonic::service::interceptor::InterceptedService;
+use tonic::transport::{Certificate, Channel, ClientTlsConfig, Endpoint, Identity};
 
 mod affordance;
 pub mod blocking;
@@ -352,33 +367,163 @@ impl PredictStream {
     }
 }
 
+/// How to reach a server that has TLS, mutual TLS or bearer tokens (docs/operations.md,
+/// "Security"). Any TLS setting makes a bare `host:port` endpoint mean `https://`.
+#[derive(Clone, Default)]
+pub struct ConnectOptions {
+    ca_pem: Option<Vec<u8>>,
+    identity: Option<(Vec<u8>, Vec<u8>)>,
+    domain: Option<String>,
+    token: Option<String>,
+}
+
+impl std::fmt::Debug for ConnectOptions {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("ConnectOptions")
+            .field("ca_certificate", &self.ca_pem.is_some())
+            .field("client_identity", &self.identity.is_some())
+            .field("domain_name", &self.domain)
+            .field("bearer_token", &self.token.as_ref().map(|_| "<redacted>"))
+            .finish()
+    }
+}
+
+impl ConnectOptions {
+    /// No TLS, no token (what [`Client::connect`] uses).
+    pub fn new() -> Self {
+        Self::default()
+    }
+
+    /// The CA certificate(s), PEM, that the server's certificate must chain to. Needed for
+    /// every `https://` endpoint: this crate carries no system trust store.
+    pub fn ca_certificate(mut self, pem: impl Into<Vec<u8>>) -> Self {
+        self.ca_pem = Some(pem.into());
+        self
+    }
+
+    /// This client's certificate chain and private key, PEM, for servers with mutual TLS.
+    pub fn client_identity(mut self, cert_pem: impl Into<Vec<u8>>, key_pem: impl Into<Vec<u8>>) -> Self {
+        self.identity = Some((cert_pem.into(), key_pem.into()));
+        self
+    }
+
+    /// The name the server's certificate must carry, when it differs from the endpoint's host
+    /// (e.g. connecting by IP address).
+    pub fn domain_name(mut self, name: impl Into<String>) -> Self {
+        self.domain = Some(name.into());
+        self
+    }
+
+    /// Sends `authorization: Bearer <token>` with every call.
+    pub fn bearer_token(mut self, token: impl Into<String>) -> Self {
+        self.token = Some(token.into());
+        self
+    }
+
+    fn uses_tls(&self) -> bool {
+        self.ca_pem.is_some() || self.identity.is_some() || self.domain.is_some()
+    }
+
+    fn tls_config(&self) -> Result<ClientTlsConfig> {
+        let ca = self.ca_pem.as_ref().ok_or_else(|| {
+            ClientError::InvalidRequest(
+                "an https:// endpoint needs ConnectOptions::ca_certificate (no system trust store is built in)".into(),
+            )
+        })?;
+        let mut config = ClientTlsConfig::new().ca_certificate(Certificate::from_pem(ca));
+        if let Some((cert, key)) = &self.identity {
+            config = config.identity(Identity::from_pem(cert, key));
+        }
+        if let Some(domain) = &self.domain {
+            config = config.domain_name(domain.clone());
+        }
+        Ok(config)
+    }
+}
+
+/// Per-call credentials: adds the bearer token, if any, to every request's metadata.
+#[derive(Clone, Default)]
+pub struct Credentials {
+    authorization: Option<AsciiMetadataValue>,
+}
+
+impl std::fmt::Debug for Credentials {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(if self.authorization.is_some() { "Credentials(bearer <redacted>)" } else { "Credentials(none)" })
+    }
+}
+
+impl Credentials {
+    /// Sends `authorization: Bearer <token>`; the token must be a valid header value.
+    pub fn bearer(token: &str) -> Result<Self> {
+        let mut value: AsciiMetadataValue = format!("Bearer {}", token.trim())
+            .parse()
+            .map_err(|_| ClientError::InvalidRequest("bearer token: not a valid header value".into()))?;
+        // Kept out of HTTP/2 header compression tables (and their side channels).
+        value.set_sensitive(true);
+        Ok(Credentials { authorization: Some(value) })
+    }
+}
+
+impl tonic::service::Interceptor for Credentials {
+    fn call(&mut self, mut request: tonic::Request<()>) -> Result<tonic::Request<()>, tonic::Status> {
+        if let Some(value) = &self.authorization {
+            request.metadata_mut().insert("authorization", value.clone());
+        }
+        Ok(request)
+    }
+}
+
+/// The service under every call: the channel, with [`Credentials`] added to each request.
+pub type Transport = InterceptedService<Channel, Credentials>;
+
 /// A connection to an a4a server. Cheap to clone; clones share the HTTP/2 connection.
 #[derive(Debug, Clone)]
 pub struct Client {
-    inner: PolicyServiceClient<Channel>,
+    inner: PolicyServiceClient<Transport>,
 }
 
 impl Client {
     /// Connects to `endpoint` (`http://host:port`; a bare `host:port` means plain HTTP/2).
     pub async fn connect(endpoint: impl Into<String>) -> Result<Self> {
-        let mut uri = endpoint.into();
-        if !uri.contains("://") {
-            uri = format!("http://{uri}");
-        }
-        let endpoint = Endpoint::from_shared(uri.clone()).map_err(|_| ClientError::InvalidEndpoint(uri))?;
-        Ok(Self::from_channel(endpoint.tcp_nodelay(true).connect().await?))
+        Self::connect_with(endpoint, &ConnectOptions::default()).await
     }
 
-    /// A client over an existing channel (custom TLS, load balancing, interceptors).
+    /// Connects to `endpoint` with TLS and/or a bearer token (`https://host:port` for TLS;
+    /// a bare `host:port` means `https://` when `options` has TLS settings).
+    pub async fn connect_with(endpoint: impl Into<String>, options: &ConnectOptions) -> Result<Self> {
+        let mut uri = endpoint.into();
+        if !uri.contains("://") {
+            let scheme = if options.uses_tls() { "https" } else { "http" };
+            uri = format!("{scheme}://{uri}");
+        }
+        let credentials = options.token.as_deref().map(Credentials::bearer).transpose()?.unwrap_or_default();
+        let mut endpoint = Endpoint::from_shared(uri.clone()).map_err(|_| ClientError::InvalidEndpoint(uri.clone()))?;
+        match endpoint.uri().scheme_str() {
+            Some("https") => endpoint = endpoint.tls_config(options.tls_config()?)?,
+            _ if options.uses_tls() => {
+                return Err(ClientError::InvalidEndpoint(format!("{uri}: TLS settings need an https:// endpoint")));
+            }
+            _ => {}
+        }
+        Ok(Self::with_credentials(endpoint.tcp_nodelay(true).connect().await?, credentials))
+    }
+
+    /// A client over an existing channel (custom TLS, load balancing), without a token.
     pub fn from_channel(channel: Channel) -> Self {
-        let inner = PolicyServiceClient::new(channel)
+        Self::with_credentials(channel, Credentials::default())
+    }
+
+    /// A client over an existing channel that sends `credentials` with every call.
+    pub fn with_credentials(channel: Channel, credentials: Credentials) -> Self {
+        let inner = PolicyServiceClient::with_interceptor(channel, credentials)
             .max_decoding_message_size(MAX_MESSAGE_BYTES)
             .max_encoding_message_size(MAX_MESSAGE_BYTES);
         Client { inner }
     }
 
     /// The generated stub, for calls this wrapper does not cover.
-    pub fn raw(&self) -> PolicyServiceClient<Channel> {
+    pub fn raw(&self) -> PolicyServiceClient<Transport> {
         self.inner.clone()
     }
 

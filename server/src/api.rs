@@ -269,12 +269,28 @@ pub struct ModelDescription<'a> {
     pub name: &'a str,
     /// Checkpoint content hash.
     pub version: &'a str,
-    /// Where it was loaded from (`embedded:<name>` for the built-in default).
+    /// Where it was loaded from (a path, or `embedded:<name>` for the built-in default); only
+    /// its last component is published (see [`public_source`]).
     pub source: &'a str,
     /// Device name, e.g. `cpu`.
     pub device: &'a str,
     /// Batching limits.
     pub batching: pb::BatchingInfo,
+}
+
+/// What `ModelInfo.source` says of a model's origin: the checkpoint directory's name, never
+/// the path to it (which tells a caller the server's file layout and user names). Sources
+/// that are not paths (`embedded:pi0_tiny`) pass unchanged.
+pub fn public_source(source: &str) -> String {
+    std::path::Path::new(source)
+        .components()
+        .filter_map(|c| match c {
+            std::path::Component::Normal(name) => name.to_str(),
+            _ => None,
+        })
+        .next_back()
+        .unwrap_or_default()
+        .to_string()
 }
 
 /// Describes a model for `ListModels` / `GetModel`.
@@ -284,7 +300,7 @@ pub fn model_info(spec: &PolicySpec, d: ModelDescription<'_>) -> pb::ModelInfo {
         family: family_to_pb(spec.family) as i32,
         stage: stage_to_pb(spec.stage) as i32,
         version: d.version.to_string(),
-        source: d.source.to_string(),
+        source: public_source(d.source),
         cameras: spec
             .cameras
             .iter()
@@ -345,6 +361,15 @@ pub fn parse_grpc_timeout(value: &str) -> Option<Duration> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn published_sources_are_names_not_paths() {
+        assert_eq!(public_source("/home/robot/checkpoints/pi0_libero"), "pi0_libero");
+        assert_eq!(public_source("/home/robot/checkpoints/pi0_libero/"), "pi0_libero");
+        assert_eq!(public_source("ckpts/./octo"), "octo");
+        assert_eq!(public_source("embedded:pi0_tiny"), "embedded:pi0_tiny");
+        assert_eq!(public_source("/"), "");
+    }
 
     fn limits() -> RequestLimits {
         RequestLimits { max_image_pixels: 64 * 64 }

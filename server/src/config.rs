@@ -14,6 +14,9 @@ use crate::api::RequestLimits;
 use crate::batcher::BatchLimits;
 use crate::embedded;
 use crate::registry::{ModelSpec, checkpoint_version};
+use crate::security::auth::TOKENS_ENV;
+use crate::security::tls::TlsPaths;
+use crate::security::{AuthPolicy, SecurityError, SecurityOptions, TokenSet};
 use crate::server::ServerOptions;
 
 /// Default gRPC address (loopback: exposing the server is a deliberate choice).
@@ -39,7 +42,7 @@ pub struct ServeArgs {
     /// gRPC listen address.
     #[arg(long, env = "A4A_ADDR", default_value = DEFAULT_ADDR)]
     pub addr: SocketAddr,
-    /// Prometheus metrics listen address (text format, any path).
+    /// Prometheus metrics listen address (`GET /metrics`; TLS with `--tls-cert`).
     #[arg(long, env = "A4A_METRICS_ADDR", default_value = DEFAULT_METRICS_ADDR)]
     pub metrics_addr: SocketAddr,
     /// Do not serve metrics.
@@ -76,6 +79,56 @@ pub struct ServeArgs {
     /// Seconds a shutdown waits for in-flight requests before cancelling them.
     #[arg(long, env = "A4A_DRAIN_TIMEOUT_SECS", default_value_t = DEFAULT_DRAIN_TIMEOUT_SECS)]
     pub drain_timeout_secs: f64,
+
+    // Security (docs/operations.md, "Security").
+    /// Server certificate chain, PEM: serves gRPC and metrics over TLS (needs `--tls-key`).
+    #[arg(long, env = "A4A_TLS_CERT")]
+    pub tls_cert: Option<PathBuf>,
+    /// Private key of `--tls-cert`, PEM (PKCS#8, PKCS#1 or SEC1).
+    #[arg(long, env = "A4A_TLS_KEY")]
+    pub tls_key: Option<PathBuf>,
+    /// CA certificate(s), PEM: clients must present a certificate it signed (mutual TLS).
+    #[arg(long, env = "A4A_TLS_CLIENT_CA")]
+    pub tls_client_ca: Option<PathBuf>,
+    /// File of bearer tokens, one `SCOPES TOKEN` per line (scopes `predict`, `admin`); with
+    /// tokens, every call needs one.
+    #[arg(long, env = "A4A_AUTH_TOKEN_FILE")]
+    pub auth_token_file: Option<PathBuf>,
+    /// Bearer tokens in the token-file format, `;`-separated; prefer the environment variable
+    /// or the file, since command lines are visible to other users.
+    #[arg(long, env = TOKENS_ENV, hide_env_values = true)]
+    pub auth_tokens: Option<Secret>,
+    /// Serve `grpc.health.v1` without a token (for probes that cannot send one).
+    #[arg(long, env = "A4A_AUTH_OPEN_HEALTH")]
+    pub auth_open_health: bool,
+    /// Serve reflection without a token.
+    #[arg(long, env = "A4A_AUTH_OPEN_REFLECTION")]
+    pub auth_open_reflection: bool,
+}
+
+/// A flag value that is never printed (`Debug` shows `<redacted>`).
+#[derive(Clone)]
+pub struct Secret(String);
+
+impl Secret {
+    /// The value.
+    pub fn expose(&self) -> &str {
+        &self.0
+    }
+}
+
+impl std::fmt::Debug for Secret {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str("<redacted>")
+    }
+}
+
+impl std::str::FromStr for Secret {
+    type Err = std::convert::Infallible;
+
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        Ok(Secret(s.to_string()))
+    }
 }
 
 /// Errors in the configuration.
@@ -113,6 +166,9 @@ pub enum ConfigError {
     /// The embedded checkpoints cannot be written out.
     #[error("embedded models: {0}")]
     Embedded(std::io::Error),
+    /// The TLS or token configuration is unusable.
+    #[error(transparent)]
+    Security(#[from] SecurityError),
 }
 
 /// The TOML model list.
@@ -295,7 +351,34 @@ impl ServeArgs {
             preprocess_threads: self.preprocess_threads.unwrap_or(defaults.preprocess_threads).max(1),
             drain_timeout: Duration::from_secs_f64(self.drain_timeout_secs),
             http2_keepalive: defaults.http2_keepalive,
+            security: self.security_options()?,
         })
+    }
+
+    /// TLS material and tokens, read and checked.
+    pub fn security_options(&self) -> Result<SecurityOptions, ConfigError> {
+        let tls_paths =
+            TlsPaths { cert: self.tls_cert.clone(), key: self.tls_key.clone(), client_ca: self.tls_client_ca.clone() };
+        let tls = tls_paths.load()?.map(Arc::new);
+        let mut tokens = match &self.auth_token_file {
+            Some(path) => Some(TokenSet::read(path)?),
+            None => None,
+        };
+        if let Some(value) = &self.auth_tokens {
+            tokens.get_or_insert_with(TokenSet::default).extend_from_env(value.expose())?;
+        }
+        let auth = match tokens {
+            Some(tokens) => Some(Arc::new(AuthPolicy::new(tokens, self.auth_open_health, self.auth_open_reflection)?)),
+            None if self.auth_open_health || self.auth_open_reflection => {
+                return Err(SecurityError::Flags(
+                    "--auth-open-health and --auth-open-reflection need tokens (--auth-token-file or A4A_AUTH_TOKENS)"
+                        .into(),
+                )
+                .into());
+            }
+            None => None,
+        };
+        Ok(SecurityOptions { tls, auth })
     }
 }
 

@@ -69,10 +69,15 @@ fn serve(args: ServeArgs) -> anyhow::Result<()> {
     let models = a4a_server::config::load(&plan, embedded.as_ref())?;
     let runtime = tokio::runtime::Builder::new_multi_thread().enable_all().build().context("starting tokio")?;
     runtime.block_on(async {
-        if !args.no_metrics {
-            a4a_server::metrics::install(args.metrics_addr)?;
-            tracing::info!(addr = %args.metrics_addr, "metrics");
-        }
+        let _metrics = if args.no_metrics {
+            None
+        } else {
+            let handle = a4a_server::metrics::install()?;
+            let tls = options.security.tls.as_deref();
+            let listener = a4a_server::exporter::serve(args.metrics_addr, handle, tls).await?;
+            tracing::info!(addr = %listener.local_addr(), tls = tls.is_some(), "metrics");
+            Some(listener)
+        };
         let server = a4a_server::start(models, options).await?;
         server.run_until(shutdown_signal()).await?;
         anyhow::Ok(())

@@ -1,12 +1,12 @@
-//! Prometheus metrics: names, buckets, and the exporter on its own port.
+//! Prometheus metrics: names, buckets, and the global recorder ([`crate::exporter`] serves it
+//! on its own port).
 //!
-//! Without an installed exporter (tests, the offline runner) every macro is a no-op.
+//! Without an installed recorder (tests, the offline runner) every macro is a no-op.
 
-use std::net::SocketAddr;
 use std::time::Duration;
 
 use metrics::{Unit, describe_counter, describe_gauge, describe_histogram};
-use metrics_exporter_prometheus::{Matcher, PrometheusBuilder};
+use metrics_exporter_prometheus::{Matcher, PrometheusBuilder, PrometheusHandle};
 
 /// Requests answered, by `model`, `rpc` and status `code` (rendered with a `_total` suffix).
 pub const REQUESTS: &str = "a4a_requests";
@@ -30,6 +30,8 @@ pub const JOBS_DROPPED: &str = "a4a_jobs_dropped";
 pub const MODEL_READY: &str = "a4a_model_ready";
 /// Duration of the warm-up forward, by `model`.
 pub const WARMUP_DURATION: &str = "a4a_warmup_duration_seconds";
+/// Calls refused for their token, by `reason` (`missing`, `malformed`, `unknown`, `scope`).
+pub const AUTH_REFUSED: &str = "a4a_auth_refused";
 
 /// Latency buckets, seconds: 100 µs to 60 s.
 const LATENCY_BUCKETS: &[f64] = &[
@@ -38,30 +40,21 @@ const LATENCY_BUCKETS: &[f64] = &[
 /// Batch-size buckets (requests).
 const BATCH_BUCKETS: &[f64] = &[1.0, 2.0, 3.0, 4.0, 6.0, 8.0, 12.0, 16.0, 24.0, 32.0, 48.0, 64.0, 128.0, 256.0];
 
-/// Errors of the metrics exporter.
+/// Errors of the metrics recorder.
 #[derive(Debug, thiserror::Error)]
-#[error("metrics exporter on {addr}: {source}")]
-pub struct MetricsError {
-    addr: SocketAddr,
-    #[source]
-    source: metrics_exporter_prometheus::BuildError,
-}
+#[error("metrics recorder: {0}")]
+pub struct MetricsError(#[from] metrics_exporter_prometheus::BuildError);
 
-/// Installs the global recorder and serves `GET /metrics` (any path) on `addr`. Needs a tokio
-/// runtime.
-pub fn install(addr: SocketAddr) -> Result<(), MetricsError> {
-    let err = |source| MetricsError { addr, source };
-    PrometheusBuilder::new()
-        .with_http_listener(addr)
+/// Installs the global recorder (once per process) and returns the handle that renders it;
+/// [`crate::exporter::serve`] serves it and runs its upkeep.
+pub fn install() -> Result<PrometheusHandle, MetricsError> {
+    let handle = PrometheusBuilder::new()
         .with_recommended_naming(true)
-        .set_buckets_for_metric(Matcher::Suffix("_seconds".into()), LATENCY_BUCKETS)
-        .map_err(err)?
-        .set_buckets_for_metric(Matcher::Full(BATCH_SIZE.into()), BATCH_BUCKETS)
-        .map_err(err)?
-        .install()
-        .map_err(err)?;
+        .set_buckets_for_metric(Matcher::Suffix("_seconds".into()), LATENCY_BUCKETS)?
+        .set_buckets_for_metric(Matcher::Full(BATCH_SIZE.into()), BATCH_BUCKETS)?
+        .install_recorder()?;
     describe();
-    Ok(())
+    Ok(handle)
 }
 
 fn describe() {
@@ -76,6 +69,7 @@ fn describe() {
     describe_counter!(JOBS_DROPPED, "Jobs dropped before running (cancelled, deadline_exceeded).");
     describe_gauge!(MODEL_READY, "1 once the model has warmed up and serves.");
     describe_gauge!(WARMUP_DURATION, Unit::Seconds, "Duration of the warm-up forward.");
+    describe_counter!(AUTH_REFUSED, "Calls refused for their bearer token, by reason.");
 }
 
 /// Records a duration in seconds on histogram `name` for `model`.

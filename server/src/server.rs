@@ -22,6 +22,7 @@ use tonic_health::server::HealthReporter;
 
 use crate::api::RequestLimits;
 use crate::registry::{ModelSpec, Registry};
+use crate::security::{self, AuthLayer, SecurityOptions};
 use crate::service::PolicyApi;
 use crate::worker::ModelState;
 
@@ -45,6 +46,8 @@ pub struct ServerOptions {
     pub drain_timeout: Duration,
     /// HTTP/2 keep-alive ping interval, to notice dead robot links.
     pub http2_keepalive: Option<Duration>,
+    /// TLS and bearer tokens (default: neither).
+    pub security: SecurityOptions,
 }
 
 impl Default for ServerOptions {
@@ -56,6 +59,7 @@ impl Default for ServerOptions {
             preprocess_threads: std::thread::available_parallelism().map_or(1, |n| n.get()),
             drain_timeout: Duration::from_secs(10),
             http2_keepalive: Some(Duration::from_secs(30)),
+            security: SecurityOptions::default(),
         }
     }
 }
@@ -104,6 +108,8 @@ pub async fn start(models: Vec<ModelSpec>, options: ServerOptions) -> Result<Run
         .await
         .map_err(|source| ServerError::Bind { addr: options.addr, source })?;
     let local_addr = listener.local_addr().map_err(|source| ServerError::Bind { addr: options.addr, source })?;
+    let security = &options.security;
+    security::warn_if_exposed("grpc", local_addr, security.tls.is_some(), Some(security.auth.is_some()));
     let (registry, workers) = Registry::start(models)?;
     let registry = Arc::new(registry);
     let draining = CancellationToken::new();
@@ -133,8 +139,12 @@ pub async fn start(models: Vec<ModelSpec>, options: ServerOptions) -> Result<Run
 
     let (stop_tx, stop_rx) = oneshot::channel::<()>();
     let incoming = TcpIncoming::from(listener).with_nodelay(Some(true));
-    let router = tonic::transport::Server::builder()
-        .http2_keepalive_interval(options.http2_keepalive)
+    let mut builder = tonic::transport::Server::builder().http2_keepalive_interval(options.http2_keepalive);
+    if let Some(tls) = &security.tls {
+        builder = builder.tls_config(tls.grpc())?;
+    }
+    let router = builder
+        .layer(AuthLayer::new(security.auth.clone()))
         .add_service(health_service)
         .add_service(reflection_v1)
         .add_service(reflection_v1alpha)
@@ -142,7 +152,7 @@ pub async fn start(models: Vec<ModelSpec>, options: ServerOptions) -> Result<Run
     let serve = tokio::spawn(router.serve_with_incoming_shutdown(incoming, async {
         let _ = stop_rx.await;
     }));
-    tracing::info!(addr = %local_addr, models = ?registry.models().iter().map(|m| &m.name).collect::<Vec<_>>(), "listening");
+    tracing::info!(addr = %local_addr, tls = security.tls.is_some(), tokens = security.auth.is_some(), models = ?registry.models().iter().map(|m| &m.name).collect::<Vec<_>>(), "listening");
     Ok(RunningServer {
         local_addr,
         registry,
