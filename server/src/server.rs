@@ -110,6 +110,11 @@ pub async fn start(models: Vec<ModelSpec>, options: ServerOptions) -> Result<Run
     let local_addr = listener.local_addr().map_err(|source| ServerError::Bind { addr: options.addr, source })?;
     let security = &options.security;
     security::warn_if_exposed("grpc", local_addr, security.tls.is_some(), Some(security.auth.is_some()));
+    // Before the model threads start, so that a TLS error leaves nothing running.
+    let mut builder = tonic::transport::Server::builder().http2_keepalive_interval(options.http2_keepalive);
+    if let Some(tls) = &security.tls {
+        builder = builder.tls_config(tls.grpc())?;
+    }
     let (registry, workers) = Registry::start(models)?;
     let registry = Arc::new(registry);
     let draining = CancellationToken::new();
@@ -139,10 +144,6 @@ pub async fn start(models: Vec<ModelSpec>, options: ServerOptions) -> Result<Run
 
     let (stop_tx, stop_rx) = oneshot::channel::<()>();
     let incoming = TcpIncoming::from(listener).with_nodelay(Some(true));
-    let mut builder = tonic::transport::Server::builder().http2_keepalive_interval(options.http2_keepalive);
-    if let Some(tls) = &security.tls {
-        builder = builder.tls_config(tls.grpc())?;
-    }
     let router = builder
         .layer(AuthLayer::new(security.auth.clone()))
         .add_service(health_service)

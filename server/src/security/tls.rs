@@ -102,7 +102,7 @@ impl TlsMaterial {
         };
         let mut http1 = builder
             .with_single_cert(chain, key)
-            .map_err(|e| invalid(sources.key, format!("does not fit the certificate: {e}")))?;
+            .map_err(|e| invalid(sources.key, format!("cannot serve with this certificate: {e}")))?;
         http1.alpn_protocols = vec![b"http/1.1".to_vec()];
         Ok(TlsMaterial { cert_pem, key_pem, client_ca_pem, http1: Arc::new(http1) })
     }
