@@ -76,6 +76,22 @@ pub struct ServeArgs {
     /// Seconds a shutdown waits for in-flight requests before cancelling them.
     #[arg(long, env = "A4A_DRAIN_TIMEOUT_SECS", default_value_t = DEFAULT_DRAIN_TIMEOUT_SECS)]
     pub drain_timeout_secs: f64,
+    /// Also speak openpi's WebSocket protocol on this address (docs/openpi.md).
+    #[arg(long, env = "A4A_OPENPI_ADDR")]
+    pub openpi_addr: Option<SocketAddr>,
+    /// Model the openpi endpoint serves (default: the first action model).
+    #[arg(long, env = "A4A_OPENPI_MODEL")]
+    pub openpi_model: Option<String>,
+    /// Observation keys the openpi clients send.
+    #[arg(long, env = "A4A_OPENPI_KEYS", value_enum, default_value = "libero")]
+    pub openpi_keys: crate::openpi::keys::Preset,
+    /// Maps an openpi camera key onto a model camera, `KEY=CAMERA`; repeatable. Without it the
+    /// preset's cameras map onto the model's in token order.
+    #[arg(long = "openpi-camera", env = "A4A_OPENPI_CAMERAS", value_delimiter = ',')]
+    pub openpi_cameras: Vec<String>,
+    /// Prompt for openpi requests that carry none (ALOHA clients send none).
+    #[arg(long, env = "A4A_OPENPI_DEFAULT_PROMPT", default_value = "")]
+    pub openpi_default_prompt: String,
 }
 
 /// Errors in the configuration.
@@ -288,6 +304,25 @@ impl ServeArgs {
             )));
         }
         let defaults = ServerOptions::default();
+        let openpi = match self.openpi_addr {
+            Some(addr) => Some(crate::openpi::OpenpiOptions {
+                addr,
+                model: self.openpi_model.clone(),
+                preset: self.openpi_keys,
+                cameras: self
+                    .openpi_cameras
+                    .iter()
+                    .map(|m| {
+                        m.split_once('=')
+                            .map(|(k, c)| (k.to_string(), c.to_string()))
+                            .ok_or_else(|| ConfigError::Invalid(format!("--openpi-camera {m:?}: expected KEY=CAMERA")))
+                    })
+                    .collect::<Result<_, _>>()?,
+                default_prompt: self.openpi_default_prompt.clone(),
+                max_frame_bytes: self.max_message_bytes,
+            }),
+            None => None,
+        };
         Ok(ServerOptions {
             addr: self.addr,
             limits: RequestLimits { max_image_pixels: self.max_image_pixels },
@@ -295,6 +330,7 @@ impl ServeArgs {
             preprocess_threads: self.preprocess_threads.unwrap_or(defaults.preprocess_threads).max(1),
             drain_timeout: Duration::from_secs_f64(self.drain_timeout_secs),
             http2_keepalive: defaults.http2_keepalive,
+            openpi,
         })
     }
 }

@@ -13,6 +13,7 @@ pub mod embedded;
 pub mod error;
 pub mod fit;
 pub mod metrics;
+pub mod openpi;
 pub mod registry;
 pub mod server;
 pub mod service;

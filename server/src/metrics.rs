@@ -28,6 +28,8 @@ pub const QUEUE_DEPTH: &str = "a4a_queue_depth";
 pub const JOBS_DROPPED: &str = "a4a_jobs_dropped";
 /// 1 once the model has run its warm-up forward and serves, else 0, by `model`.
 pub const MODEL_READY: &str = "a4a_model_ready";
+/// Open connections of the openpi WebSocket endpoint.
+pub const OPENPI_CONNECTIONS: &str = "a4a_openpi_connections";
 /// Duration of the warm-up forward, by `model`.
 pub const WARMUP_DURATION: &str = "a4a_warmup_duration_seconds";
 
@@ -75,6 +77,7 @@ fn describe() {
     describe_gauge!(QUEUE_DEPTH, Unit::Count, "Admitted requests not yet in a batch.");
     describe_counter!(JOBS_DROPPED, "Jobs dropped before running (cancelled, deadline_exceeded).");
     describe_gauge!(MODEL_READY, "1 once the model has warmed up and serves.");
+    describe_gauge!(OPENPI_CONNECTIONS, Unit::Count, "Open connections of the openpi WebSocket endpoint.");
     describe_gauge!(WARMUP_DURATION, Unit::Seconds, "Duration of the warm-up forward.");
 }
 

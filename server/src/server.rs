@@ -45,6 +45,8 @@ pub struct ServerOptions {
     pub drain_timeout: Duration,
     /// HTTP/2 keep-alive ping interval, to notice dead robot links.
     pub http2_keepalive: Option<Duration>,
+    /// The openpi-compatible WebSocket endpoint, when enabled.
+    pub openpi: Option<crate::openpi::OpenpiOptions>,
 }
 
 impl Default for ServerOptions {
@@ -56,6 +58,7 @@ impl Default for ServerOptions {
             preprocess_threads: std::thread::available_parallelism().map_or(1, |n| n.get()),
             drain_timeout: Duration::from_secs(10),
             http2_keepalive: Some(Duration::from_secs(30)),
+            openpi: None,
         }
     }
 }
@@ -80,6 +83,9 @@ pub enum ServerError {
     /// The transport failed.
     #[error("transport: {0}")]
     Transport(#[from] tonic::transport::Error),
+    /// The openpi endpoint did not start.
+    #[error(transparent)]
+    Openpi(#[from] crate::openpi::OpenpiError),
 }
 
 /// The health service name of the model service as a whole.
@@ -88,6 +94,7 @@ pub const POLICY_SERVICE_NAME: &str = <PolicyServiceServer<PolicyApi> as NamedSe
 /// A server that is accepting requests.
 pub struct RunningServer {
     local_addr: SocketAddr,
+    openpi_addr: Option<SocketAddr>,
     registry: Arc<Registry>,
     draining: CancellationToken,
     cancel_streams: CancellationToken,
@@ -127,6 +134,15 @@ pub async fn start(models: Vec<ModelSpec>, options: ServerOptions) -> Result<Run
         draining.clone(),
         cancel_streams.clone(),
     );
+    let openpi_addr = match &options.openpi {
+        Some(openpi) => {
+            let bound = crate::openpi::bind(openpi, api.clone(), &registry, draining.clone()).await?;
+            let addr = bound.local_addr().map_err(|source| ServerError::Bind { addr: openpi.addr, source })?;
+            tokio::spawn(bound.serve());
+            Some(addr)
+        }
+        None => None,
+    };
     let policy_service = PolicyServiceServer::new(api)
         .max_decoding_message_size(options.max_message_bytes)
         .max_encoding_message_size(options.max_message_bytes);
@@ -145,6 +161,7 @@ pub async fn start(models: Vec<ModelSpec>, options: ServerOptions) -> Result<Run
     tracing::info!(addr = %local_addr, models = ?registry.models().iter().map(|m| &m.name).collect::<Vec<_>>(), "listening");
     Ok(RunningServer {
         local_addr,
+        openpi_addr,
         registry,
         draining,
         cancel_streams,
@@ -203,7 +220,12 @@ impl RunningServer {
         self.local_addr
     }
 
-    /// The served models.
+    /// The bound address of the openpi endpoint, when enabled.
+    pub fn openpi_addr(&self) -> Option<SocketAddr> {
+        self.openpi_addr
+    }
+
+    /// The model registry.
     pub fn registry(&self) -> &Arc<Registry> {
         &self.registry
     }
