@@ -14,6 +14,7 @@ pub mod error;
 pub mod exporter;
 pub mod fit;
 pub mod metrics;
+pub mod openpi;
 pub mod registry;
 pub mod security;
 pub mod server;
