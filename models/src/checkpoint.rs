@@ -157,6 +157,14 @@ impl Weights {
                 Tensor::zeros((), dtype, dev)?.broadcast_as(shape.as_slice())?
             }
         };
+        // An integer tensor where a float weight belongs is a corrupt checkpoint, not a cast.
+        if dtype.is_float() && !t.dtype().is_float() {
+            return Err(candle_core::Error::Msg(format!(
+                "{}: tensor `{key}` is stored as {:?}; float weights (F32, BF16, F16) are expected",
+                self.file_of(key).display(),
+                t.dtype()
+            )));
+        }
         if let Ok(mut c) = self.consumed.lock() {
             c.insert(key.to_string());
         }
@@ -180,6 +188,15 @@ impl Weights {
     fn missing(&self, key: &str) -> candle_core::Error {
         candle_core::Error::Msg(format!("{}: missing tensor `{key}`", self.origin.display()))
     }
+}
+
+/// Fails unless `value`, read from `key` of the config file `path`, lies in `range`: sizes
+/// that drive loops and allocations (steps, chunk lengths, prompt lengths) are checked at load.
+pub fn check_range(path: &Path, key: &str, value: usize, range: std::ops::RangeInclusive<usize>) -> Result<()> {
+    if range.contains(&value) {
+        return Ok(());
+    }
+    Err(PolicyError::checkpoint(path, format!("{key}: {value} is outside {}..={}", range.start(), range.end())))
 }
 
 struct Shared(Arc<Weights>);
@@ -232,6 +249,20 @@ mod tests {
         assert!(err.contains("missing tensor `b.bias`"), "{err}");
         assert_eq!(vb.get((2, 3), "a.weight").unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap(), 15.0);
         assert_eq!(w.consumed(), BTreeSet::from(["a.weight".to_string()]));
+        std::fs::remove_dir_all(&dir).ok();
+    }
+
+    #[test]
+    fn integer_tensors_are_refused_as_float_weights() {
+        let dir = std::env::temp_dir().join(format!("a4a-weights-int-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("model.safetensors");
+        let t = Tensor::new(&[1i16, 2, 3], &Device::Cpu).unwrap();
+        candle_core::safetensors::save(&HashMap::from([("w".to_string(), t)]), &path).unwrap();
+        let w = Weights::open(std::slice::from_ref(&path)).unwrap();
+        let err = w.var_builder(DType::F32, &Device::Cpu).get(3, "w").unwrap_err().to_string();
+        assert!(err.contains("model.safetensors") && err.contains("`w`") && err.contains("I16"), "{err}");
+        assert!(w.load("w", DType::I64, &Device::Cpu).is_ok(), "integer buffers still load as integers");
         std::fs::remove_dir_all(&dir).ok();
     }
 

@@ -20,6 +20,6 @@ pub use error::{PolicyError, Result};
 pub use policies::{LoadOptions, load};
 pub use policy::{
     ActionChunk, AffordanceSpec, BatchKey, CameraSpec, Event, EventSink, Family, Frame, Image, Instruction, NoEvents,
-    Noise, Observation, Output, Pixels, PointQuery, PointTracks, Policy, PolicySpec, Prepared, Request, Sampling,
-    Stage,
+    Noise, Observation, Output, Pixels, PointQuery, PointTracks, Policy, PolicySpec, Prepared, PromptLimit, Request,
+    Sampling, Stage,
 };

@@ -443,7 +443,38 @@ pub trait Policy: Send + Sync {
     /// Chunk models emit each finished step to `events` before returning; autoregressive ones
     /// emit progress as they decode.
     fn forward(&self, batch: &[&Prepared], events: &mut dyn EventSink) -> Result<Vec<Output>>;
+
+    /// The longest prompt the model takes, from its own limits; `None` when it reads no text.
+    fn prompt_limit(&self) -> Option<PromptLimit> {
+        None
+    }
 }
+
+/// How long a tokenised prompt may be.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct PromptLimit {
+    /// Most prompt tokens (template and special tokens included).
+    pub max_tokens: usize,
+    /// Whether longer prompts are cut to `max_tokens`, as the reference tokenizer does, rather
+    /// than refused.
+    pub truncates: bool,
+}
+
+/// Most characters of client input quoted back in an error message.
+pub const ECHO_CHARS: usize = 64;
+
+/// Client input as it may appear in an error message: at most [`ECHO_CHARS`] characters, then
+/// `…`. Every message that quotes a name, key or text from a request goes through this.
+pub fn echo(s: &str) -> String {
+    match s.char_indices().nth(ECHO_CHARS) {
+        Some((cut, _)) => format!("{}…", &s[..cut]),
+        None => s.to_string(),
+    }
+}
+
+/// Largest coordinate accepted in query points, in the model's units (metres): far beyond any
+/// workspace, small enough that normalising it stays finite.
+pub const MAX_POINT_COORDINATE: f32 = 1.0e4;
 
 impl PolicySpec {
     /// Checks a request against the spec (cameras, state, history, noise, steps, points) so
@@ -490,7 +521,7 @@ impl PolicySpec {
         {
             return Err(PolicyError::invalid(
                 "unnorm_key",
-                format!("unknown key {key:?}; the model has {:?}", self.unnorm_keys),
+                format!("unknown key {:?}; the model has {:?}", echo(key), self.unnorm_keys),
             ));
         }
         match (&self.affordance, &req.points) {
@@ -506,7 +537,7 @@ impl PolicySpec {
 
     fn validate_images(&self, images: &[(String, Image)], field: &str) -> Result<()> {
         for (i, (name, img)) in images.iter().enumerate() {
-            let f = format!("{field}[\"{name}\"]");
+            let f = format!("{field}[\"{}\"]", echo(name));
             if !self.cameras.iter().any(|c| &c.name == name) {
                 let known: Vec<&str> = self.cameras.iter().map(|c| c.name.as_str()).collect();
                 return Err(PolicyError::invalid(f, format!("unknown camera; the model reads {known:?}")));
@@ -554,8 +585,13 @@ impl PolicySpec {
     }
 }
 
-/// Upper bound on requested denoising steps (keeps one request from holding a worker for long).
+/// Upper bound on denoising steps, requested or configured (the server's default bound per
+/// model is lower: a multiple of the model's own default).
 pub const MAX_NUM_STEPS: usize = 1000;
+/// Upper bound on a configured action chunk (or horizon), in steps.
+pub const MAX_CHUNK_SIZE: usize = 1024;
+/// Upper bound on a configured prompt length, in tokens.
+pub const MAX_PROMPT_TOKENS: usize = 8192;
 
 fn validate_state(dim: Option<usize>, state: Option<&[f32]>, field: &str) -> Result<()> {
     match (dim, state) {
@@ -592,7 +628,14 @@ fn validate_points(aff: &AffordanceSpec, p: &PointQuery) -> Result<()> {
     if p.horizon == 0 || p.horizon > aff.horizon {
         return Err(PolicyError::invalid("horizon", format!("{} is outside 1..={}", p.horizon, aff.horizon)));
     }
-    check_finite(&p.xyz, "query.xyz")
+    check_finite(&p.xyz, "query.xyz")?;
+    match p.xyz.iter().position(|x| x.abs() > MAX_POINT_COORDINATE) {
+        Some(i) => Err(PolicyError::invalid(
+            format!("query.xyz[{i}]"),
+            format!("{} is beyond the largest coordinate accepted, {MAX_POINT_COORDINATE}", p.xyz[i]),
+        )),
+        None => Ok(()),
+    }
 }
 
 /// Fails on the first NaN or infinity, naming its index.

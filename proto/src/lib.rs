@@ -1,6 +1,8 @@
 //! The `a4a.v1` API: generated message types, client and server stubs, and the encoded file
 //! descriptor set for gRPC reflection.
 
+pub mod codec;
+
 /// Package `a4a.v1`.
 pub mod v1 {
     #![allow(clippy::all, clippy::pedantic, missing_docs)]

@@ -1,14 +1,19 @@
 //! Protobuf ⇄ domain conversion, with every check that belongs to the network side: raw byte
-//! lengths, JPEG/PNG decoding, the pixel limit, tensor shapes, NaN/Inf in what the model spec
-//! does not cover. Model-level checks (cameras, state length, noise shape, points) stay in
+//! lengths, JPEG/PNG decoding, tensor shapes, NaN/Inf in what the model spec does not cover,
+//! and the request limits. Model-level checks (state length, noise shape, points) stay in
 //! `PolicySpec::validate`, which the service calls next.
+//!
+//! The rule here: every cost a request can cause is bounded before it is paid. Nothing is
+//! allocated in proportion to a wire value that has not been checked; images are counted, their
+//! cameras checked and their pixels summed from the JPEG/PNG headers before any is decoded.
 
 use std::io::Cursor;
 use std::time::Duration;
 
+use a4a_models::policy::{MAX_NUM_STEPS, check_finite, echo};
 use a4a_models::{
-    ActionChunk, Family, Frame, Image, Instruction, Noise, Observation, Pixels, PointQuery, PointTracks, PolicySpec,
-    Request, Sampling, Stage, policy::check_finite,
+    ActionChunk, Family, Frame, Image, Instruction, Noise, Observation, Pixels, PointQuery, PointTracks, Policy,
+    PolicyError, PolicySpec, PromptLimit, Request, Sampling, Stage,
 };
 use a4a_proto::v1 as pb;
 use image::{DynamicImage, ImageDecoder, ImageFormat, ImageReader};
@@ -19,26 +24,129 @@ use crate::error::ServeError;
 const RGB_CHANNELS: u64 = 3;
 /// Decoder working memory allowed per output byte (JPEG/PNG decoders buffer rows and planes).
 const DECODE_ALLOC_FACTOR: u64 = 4;
+/// Default largest image, pixels (4096 × 4096).
+pub const DEFAULT_MAX_IMAGE_PIXELS: u64 = 4096 * 4096;
+/// Default largest sum of pixels over one request's images: one largest image's worth, which
+/// bounds a request's decoding and resizing time whatever its image count.
+pub const DEFAULT_MAX_REQUEST_PIXELS: u64 = 4096 * 4096;
+/// Default most images per request, history included.
+pub const DEFAULT_MAX_IMAGES: usize = 16;
+/// Default longest instruction, bytes (hundreds of prompt tokens; tokenising it takes
+/// microseconds).
+pub const DEFAULT_MAX_INSTRUCTION_BYTES: usize = 8 << 10;
+/// Default largest message, bytes.
+pub const DEFAULT_MAX_MESSAGE_BYTES: usize = 64 << 20;
+/// Without `--max-num-steps`, a request may ask for this many times the model's default steps.
+pub const DEFAULT_STEPS_FACTOR: usize = 4;
 
-/// Network-facing limits on one request.
+/// Server-wide limits on one request (flags); [`ModelLimits::new`] resolves them per model.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct RequestLimits {
     /// Largest image accepted, in pixels (width × height), raw or encoded.
     pub max_image_pixels: u64,
+    /// Largest sum of width × height over one request's images, history included.
+    pub max_request_pixels: u64,
+    /// Most images in one request, history included.
+    pub max_images: usize,
+    /// Longest instruction, UTF-8 bytes, checked before tokenising.
+    pub max_instruction_bytes: usize,
+    /// Largest `Sampling.num_steps`; `None` allows [`DEFAULT_STEPS_FACTOR`] × the model's default.
+    pub max_num_steps: Option<usize>,
+    /// Largest request or response message, bytes (enforced by the transport).
+    pub max_message_bytes: usize,
 }
 
 impl Default for RequestLimits {
     fn default() -> Self {
-        RequestLimits { max_image_pixels: 16 * 1024 * 1024 }
+        RequestLimits {
+            max_image_pixels: DEFAULT_MAX_IMAGE_PIXELS,
+            max_request_pixels: DEFAULT_MAX_REQUEST_PIXELS,
+            max_images: DEFAULT_MAX_IMAGES,
+            max_instruction_bytes: DEFAULT_MAX_INSTRUCTION_BYTES,
+            max_num_steps: None,
+            max_message_bytes: DEFAULT_MAX_MESSAGE_BYTES,
+        }
+    }
+}
+
+impl RequestLimits {
+    /// Refuses limits that would make every request fail (or none be bounded); `flag` spells
+    /// each value's option name in the error.
+    pub fn check(&self) -> Result<(), String> {
+        let zero = [
+            ("--max-image-pixels", self.max_image_pixels == 0),
+            ("--max-request-pixels", self.max_request_pixels == 0),
+            ("--max-images", self.max_images == 0),
+            ("--max-instruction-bytes", self.max_instruction_bytes == 0),
+            ("--max-num-steps", self.max_num_steps == Some(0)),
+            ("--max-message-bytes", self.max_message_bytes == 0),
+        ];
+        if let Some((flag, _)) = zero.iter().find(|(_, z)| *z) {
+            return Err(format!("{flag} must be at least 1"));
+        }
+        if let Some(n) = self.max_num_steps.filter(|&n| n > MAX_NUM_STEPS) {
+            return Err(format!("--max-num-steps {n} exceeds {MAX_NUM_STEPS}"));
+        }
+        Ok(())
+    }
+}
+
+/// The limits of one model: the server's, plus what the model itself bounds.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct ModelLimits {
+    /// The server-wide limits.
+    pub server: RequestLimits,
+    /// Most history frames (the model's window).
+    pub history_frames: usize,
+    /// The model's prompt bound, if it reads text.
+    pub prompt: Option<PromptLimit>,
+    /// Largest `Sampling.num_steps`; `None` for deterministic models.
+    pub num_steps: Option<usize>,
+    /// Query points per request, for stage-one models.
+    pub points: Option<usize>,
+}
+
+impl ModelLimits {
+    /// Resolves `server` for `policy`.
+    pub fn new(policy: &dyn Policy, server: &RequestLimits) -> Self {
+        let spec = policy.spec();
+        let num_steps = spec.num_steps.map(|default| {
+            server.max_num_steps.unwrap_or(default.saturating_mul(DEFAULT_STEPS_FACTOR)).clamp(1, MAX_NUM_STEPS)
+        });
+        ModelLimits {
+            server: *server,
+            history_frames: spec.history_frames,
+            prompt: policy.prompt_limit(),
+            num_steps,
+            points: spec.affordance.as_ref().map(|a| a.num_points),
+        }
+    }
+
+    /// As `GetModel` reports them.
+    pub fn to_pb(&self) -> pb::RequestLimitsInfo {
+        let u32_of = |n: usize| u32::try_from(n).unwrap_or(u32::MAX);
+        pb::RequestLimitsInfo {
+            max_message_bytes: self.server.max_message_bytes as u64,
+            max_image_pixels: self.server.max_image_pixels,
+            max_request_pixels: self.server.max_request_pixels,
+            max_images: u32_of(self.server.max_images),
+            max_history_frames: u32_of(self.history_frames),
+            max_instruction_bytes: self.server.max_instruction_bytes as u64,
+            max_prompt_tokens: self.prompt.map_or(0, |p| u32_of(p.max_tokens)),
+            prompt_truncated: self.prompt.is_some_and(|p| p.truncates),
+            max_num_steps: self.num_steps.map_or(0, u32_of),
+            max_points: self.points.map_or(0, u32_of),
+        }
     }
 }
 
 /// The domain request of a `Predict` / `PredictStream` call.
-pub fn action_request(req: pb::PredictRequest, limits: &RequestLimits) -> Result<Request, ServeError> {
+pub fn action_request(req: pb::PredictRequest, spec: &PolicySpec, limits: &ModelLimits) -> Result<Request, ServeError> {
+    let sampling = sampling(req.sampling, "sampling", limits)?;
     Ok(Request {
-        observation: observation(req.observation, limits)?,
+        observation: observation(req.observation, spec, limits)?,
         points: None,
-        sampling: sampling(req.sampling, "sampling")?,
+        sampling,
         unnorm_key: non_empty(req.unnorm_key),
     })
 }
@@ -47,17 +155,40 @@ pub fn action_request(req: pb::PredictRequest, limits: &RequestLimits) -> Result
 pub fn affordance_request(
     req: pb::AffordanceRequest,
     spec: &PolicySpec,
-    limits: &RequestLimits,
+    limits: &ModelLimits,
 ) -> Result<Request, ServeError> {
     let query = req.query.ok_or_else(|| ServeError::invalid("query", "missing; an affordance model needs points"))?;
+    let Some(aff) = &spec.affordance else {
+        return Err(ServeError::Policy(PolicyError::WrongStage {
+            stage: spec.stage,
+            reason: "query points are only accepted by affordance (stage-one) models".into(),
+        }));
+    };
+    // The sizes are checked before anything is allocated from them (the default mask).
     let num_points = query.num_points as usize;
+    if num_points != aff.num_points {
+        return Err(ServeError::invalid(
+            "query.num_points",
+            format!("{num_points}, the model takes {}", aff.num_points),
+        ));
+    }
+    let frames = query.frames as usize;
+    if frames != aff.context_frames {
+        return Err(ServeError::invalid(
+            "query.frames",
+            format!("{frames}, the model takes {} context frames", aff.context_frames),
+        ));
+    }
+    if !query.valid.is_empty() && query.valid.len() != num_points {
+        return Err(ServeError::invalid("query.valid", format!("{} flags, expected {num_points}", query.valid.len())));
+    }
     let valid = if query.valid.is_empty() { vec![true; num_points] } else { query.valid };
-    let default_horizon = spec.affordance.as_ref().map_or(0, |a| a.horizon);
-    let horizon = if req.horizon == 0 { default_horizon } else { req.horizon as usize };
+    let horizon = if req.horizon == 0 { aff.horizon } else { req.horizon as usize };
+    let sampling = sampling(req.sampling, "sampling", limits)?;
     Ok(Request {
-        observation: observation(req.observation, limits)?,
-        points: Some(PointQuery { num_points, frames: query.frames as usize, xyz: query.xyz, valid, horizon }),
-        sampling: sampling(req.sampling, "sampling")?,
+        observation: observation(req.observation, spec, limits)?,
+        points: Some(PointQuery { num_points, frames, xyz: query.xyz, valid, horizon }),
+        sampling,
         unnorm_key: None,
     })
 }
@@ -66,50 +197,143 @@ fn non_empty(s: String) -> Option<String> {
     if s.is_empty() { None } else { Some(s) }
 }
 
-/// Converts an observation; images are decoded here.
-pub fn observation(obs: Option<pb::Observation>, limits: &RequestLimits) -> Result<Observation, ServeError> {
+/// One image of a request before decoding: where it goes and its field path.
+struct Pending {
+    field: String,
+    name: String,
+    image: pb::Image,
+    frame: Option<usize>,
+}
+
+/// Converts an observation. Instruction length, history length, image count, camera names and
+/// the request's summed pixels (from the headers) are checked before any image is decoded.
+pub fn observation(
+    obs: Option<pb::Observation>,
+    spec: &PolicySpec,
+    limits: &ModelLimits,
+) -> Result<Observation, ServeError> {
     let obs = obs.ok_or_else(|| ServeError::invalid("observation", "missing"))?;
-    let current = images(obs.images, "observation.images", limits)?;
-    let history = obs
-        .history
-        .into_iter()
-        .enumerate()
-        .map(|(i, f)| {
-            Ok(Frame {
-                images: images(f.images, &format!("observation.history[{i}].images"), limits)?,
-                state: Some(f.state).filter(|s| !s.is_empty()),
-            })
-        })
-        .collect::<Result<_, ServeError>>()?;
+    let server = &limits.server;
+    if obs.instruction.len() > server.max_instruction_bytes {
+        return Err(ServeError::invalid(
+            "observation.instruction",
+            format!(
+                "{} bytes exceeds the server's limit of {} bytes",
+                obs.instruction.len(),
+                server.max_instruction_bytes
+            ),
+        ));
+    }
+    if obs.history.len() > limits.history_frames {
+        return Err(ServeError::invalid(
+            "observation.history",
+            format!("{} frames, the model uses at most {}", obs.history.len(), limits.history_frames),
+        ));
+    }
+    let count = obs.images.len() + obs.history.iter().map(|f| f.images.len()).sum::<usize>();
+    if count > server.max_images {
+        return Err(ServeError::invalid(
+            "observation.images",
+            format!(
+                "{count} images (history included) exceeds the server's limit of {} per request",
+                server.max_images
+            ),
+        ));
+    }
+    let mut pending = Vec::with_capacity(count);
+    let mut states = Vec::with_capacity(obs.history.len());
+    collect(obs.images, "observation.images", None, spec, &mut pending)?;
+    for (i, f) in obs.history.into_iter().enumerate() {
+        collect(f.images, &format!("observation.history[{i}].images"), Some(i), spec, &mut pending)?;
+        states.push(Some(f.state).filter(|s| !s.is_empty()));
+    }
+    let mut total = 0u64;
+    for p in &pending {
+        let (w, h) = header(&p.image, &p.field, server)?;
+        total += u64::from(w) * u64::from(h);
+        if total > server.max_request_pixels {
+            return Err(ServeError::invalid(
+                &p.field,
+                format!(
+                    "the request's images add up to more than the server's limit of {} pixels per request",
+                    server.max_request_pixels
+                ),
+            ));
+        }
+    }
+    let mut current = Vec::new();
+    let mut history: Vec<Frame> = states.into_iter().map(|state| Frame { images: Vec::new(), state }).collect();
+    for p in pending {
+        let img = image(p.image, &p.field, server)?;
+        match p.frame {
+            None => current.push((p.name, img)),
+            Some(i) => history[i].images.push((p.name, img)),
+        }
+    }
     let instruction = if obs.instruction.is_empty() { Instruction::None } else { Instruction::Text(obs.instruction) };
     let state = Some(obs.state).filter(|s| !s.is_empty());
     Ok(Observation { images: current, state, instruction, history })
 }
 
-fn images(
+/// Moves one image map into `out`, sorted by name (errors about several bad images are then
+/// reproducible), refusing cameras the model does not read.
+fn collect(
     map: std::collections::HashMap<String, pb::Image>,
     field: &str,
-    limits: &RequestLimits,
-) -> Result<Vec<(String, Image)>, ServeError> {
-    // Sorted so that errors about several bad images are reproducible.
+    frame: Option<usize>,
+    spec: &PolicySpec,
+    out: &mut Vec<Pending>,
+) -> Result<(), ServeError> {
     let mut entries: Vec<(String, pb::Image)> = map.into_iter().collect();
     entries.sort_by(|a, b| a.0.cmp(&b.0));
-    entries
-        .into_iter()
-        .map(|(name, img)| {
-            let f = format!("{field}[\"{name}\"]");
-            Ok((name, image(img, &f, limits)?))
-        })
-        .collect()
+    for (name, image) in entries {
+        let field = format!("{field}[\"{}\"]", echo(&name));
+        if !spec.cameras.iter().any(|c| c.name == name) {
+            let known: Vec<&str> = spec.cameras.iter().map(|c| c.name.as_str()).collect();
+            return Err(ServeError::invalid(field, format!("unknown camera; the model reads {known:?}")));
+        }
+        out.push(Pending { field, name, image, frame });
+    }
+    Ok(())
+}
+
+/// The size of an image from its header (raw: the declared size, checked against the data),
+/// after the per-image pixel limit; nothing is decoded.
+fn header(img: &pb::Image, field: &str, limits: &RequestLimits) -> Result<(u32, u32), ServeError> {
+    let format = match format(img, field)? {
+        None => {
+            check_raw(img, field, limits)?;
+            return Ok((img.width, img.height));
+        }
+        Some(f) => f,
+    };
+    let name = format_name(format);
+    let read = || -> Result<(u32, u32), ServeError> {
+        let (w, h) = reader(img, format, limits).into_decoder().map_err(undecodable(name, field))?.dimensions();
+        check_pixels(u64::from(w), u64::from(h), field, limits)?;
+        Ok((w, h))
+    };
+    // The header parsers read untrusted bytes too: a panic is bad input, not a server fault.
+    std::panic::catch_unwind(read).unwrap_or_else(|_| {
+        Err(ServeError::invalid(format!("{field}.data"), format!("undecodable {name}: the decoder failed")))
+    })
 }
 
 /// Converts one image: raw RGB8 is checked against width × height × 3, JPEG/PNG are decoded
 /// to RGB8 after their header passes the pixel limit.
 pub fn image(img: pb::Image, field: &str, limits: &RequestLimits) -> Result<Image, ServeError> {
+    match format(&img, field)? {
+        None => raw_image(img, field, limits),
+        Some(format) => decode_image(&img, format, field, limits),
+    }
+}
+
+/// `None` for raw RGB8, else the file format.
+fn format(img: &pb::Image, field: &str) -> Result<Option<ImageFormat>, ServeError> {
     let encoding = pb::ImageEncoding::try_from(img.encoding)
         .map_err(|_| ServeError::invalid(format!("{field}.encoding"), format!("unknown value {}", img.encoding)))?;
-    let format = match encoding {
-        pb::ImageEncoding::Rgb8 => return raw_image(img, field, limits),
+    Ok(Some(match encoding {
+        pb::ImageEncoding::Rgb8 => return Ok(None),
         pb::ImageEncoding::Jpeg => ImageFormat::Jpeg,
         pb::ImageEncoding::Png => ImageFormat::Png,
         pb::ImageEncoding::Unspecified => match image::guess_format(&img.data) {
@@ -122,8 +346,23 @@ pub fn image(img: pb::Image, field: &str, limits: &RequestLimits) -> Result<Imag
                 ));
             }
         },
-    };
-    decode_image(&img, format, field, limits)
+    }))
+}
+
+fn format_name(format: ImageFormat) -> &'static str {
+    if format == ImageFormat::Jpeg { "JPEG" } else { "PNG" }
+}
+
+fn undecodable<'a>(name: &'a str, field: &'a str) -> impl Fn(image::ImageError) -> ServeError + 'a {
+    move |e| ServeError::invalid(format!("{field}.data"), format!("undecodable {name}: {e}"))
+}
+
+fn reader<'a>(img: &'a pb::Image, format: ImageFormat, limits: &RequestLimits) -> ImageReader<Cursor<&'a [u8]>> {
+    let mut reader = ImageReader::with_format(Cursor::new(&img.data[..]), format);
+    let mut decode_limits = image::Limits::default();
+    decode_limits.max_alloc = Some(limits.max_image_pixels * RGB_CHANNELS * DECODE_ALLOC_FACTOR);
+    reader.limits(decode_limits);
+    reader
 }
 
 fn check_pixels(width: u64, height: u64, field: &str, limits: &RequestLimits) -> Result<(), ServeError> {
@@ -137,7 +376,7 @@ fn check_pixels(width: u64, height: u64, field: &str, limits: &RequestLimits) ->
     Ok(())
 }
 
-fn raw_image(img: pb::Image, field: &str, limits: &RequestLimits) -> Result<Image, ServeError> {
+fn check_raw(img: &pb::Image, field: &str, limits: &RequestLimits) -> Result<(), ServeError> {
     if img.width == 0 || img.height == 0 {
         return Err(ServeError::invalid(
             field,
@@ -153,7 +392,12 @@ fn raw_image(img: pb::Image, field: &str, limits: &RequestLimits) -> Result<Imag
             format!("raw image has {} bytes, expected {expected} ({w}x{h}x3)", img.data.len()),
         ));
     }
-    Ok(Image { height: h as usize, width: w as usize, pixels: Pixels::Rgb8(img.data) })
+    Ok(())
+}
+
+fn raw_image(img: pb::Image, field: &str, limits: &RequestLimits) -> Result<Image, ServeError> {
+    check_raw(&img, field, limits)?;
+    Ok(Image { height: img.height as usize, width: img.width as usize, pixels: Pixels::Rgb8(img.data) })
 }
 
 fn decode_image(
@@ -162,7 +406,7 @@ fn decode_image(
     field: &str,
     limits: &RequestLimits,
 ) -> Result<Image, ServeError> {
-    let name = if format == ImageFormat::Jpeg { "JPEG" } else { "PNG" };
+    let name = format_name(format);
     // The decoders parse untrusted bytes: a panic inside one is bad input, not a server fault.
     std::panic::catch_unwind(|| decode_unguarded(img, format, name, field, limits)).unwrap_or_else(|_| {
         Err(ServeError::invalid(format!("{field}.data"), format!("undecodable {name}: the decoder failed")))
@@ -176,12 +420,8 @@ fn decode_unguarded(
     field: &str,
     limits: &RequestLimits,
 ) -> Result<Image, ServeError> {
-    let bad = |e: image::ImageError| ServeError::invalid(format!("{field}.data"), format!("undecodable {name}: {e}"));
-    let mut reader = ImageReader::with_format(Cursor::new(&img.data[..]), format);
-    let mut decode_limits = image::Limits::default();
-    decode_limits.max_alloc = Some(limits.max_image_pixels * RGB_CHANNELS * DECODE_ALLOC_FACTOR);
-    reader.limits(decode_limits);
-    let decoder = reader.into_decoder().map_err(bad)?;
+    let bad = undecodable(name, field);
+    let decoder = reader(img, format, limits).into_decoder().map_err(&bad)?;
     let (w, h) = decoder.dimensions();
     check_pixels(u64::from(w), u64::from(h), field, limits)?;
     if (img.width != 0 && img.width != w) || (img.height != 0 && img.height != h) {
@@ -193,13 +433,21 @@ fn decode_unguarded(
     if w == 0 || h == 0 {
         return Err(ServeError::invalid(field, format!("empty {name} ({w}x{h})")));
     }
-    let rgb = DynamicImage::from_decoder(decoder).map_err(bad)?.into_rgb8();
+    let rgb = DynamicImage::from_decoder(decoder).map_err(&bad)?.into_rgb8();
     Ok(Image { height: h as usize, width: w as usize, pixels: Pixels::Rgb8(rgb.into_raw()) })
 }
 
 /// Converts sampler controls; `field` is the message's path.
-pub fn sampling(s: Option<pb::Sampling>, field: &str) -> Result<Sampling, ServeError> {
+pub fn sampling(s: Option<pb::Sampling>, field: &str, limits: &ModelLimits) -> Result<Sampling, ServeError> {
     let Some(s) = s else { return Ok(Sampling::default()) };
+    if let Some(max) = limits.num_steps
+        && s.num_steps as usize > max
+    {
+        return Err(ServeError::invalid(
+            format!("{field}.num_steps"),
+            format!("{} exceeds the server's limit of {max} for this model", s.num_steps),
+        ));
+    }
     let noise = match s.noise {
         Some(t) if !(t.shape.is_empty() && t.values.is_empty()) => Some(noise(t, &format!("{field}.noise"))?),
         _ => None,
@@ -315,6 +563,8 @@ pub fn model_info(spec: &PolicySpec, d: ModelDescription<'_>) -> pb::ModelInfo {
         dtype: spec.dtype.clone(),
         batching: Some(d.batching),
         needs_instruction: spec.needs_instruction,
+        // Filled by the service, which holds the server's limits (`ModelLimits::to_pb`).
+        limits: None,
     }
 }
 
@@ -347,7 +597,11 @@ mod tests {
     use super::*;
 
     fn limits() -> RequestLimits {
-        RequestLimits { max_image_pixels: 64 * 64 }
+        RequestLimits { max_image_pixels: 64 * 64, ..Default::default() }
+    }
+
+    fn model_limits() -> ModelLimits {
+        ModelLimits { server: limits(), history_frames: 0, prompt: None, num_steps: Some(10), points: None }
     }
 
     fn field_of(e: ServeError) -> String {
@@ -434,16 +688,16 @@ mod tests {
             noise: Some(pb::Tensor { shape: vec![2, 2], values: vec![0.0, 1.0, f32::NAN, 2.0] }),
             num_steps: 0,
         };
-        assert_eq!(field_of(sampling(Some(s), "sampling").unwrap_err()), "sampling.noise.values[2]");
+        assert_eq!(field_of(sampling(Some(s), "sampling", &model_limits()).unwrap_err()), "sampling.noise.values[2]");
         let s =
             pb::Sampling { seed: Some(3), noise: Some(pb::Tensor { shape: vec![3], values: vec![0.0] }), num_steps: 4 };
-        assert_eq!(field_of(sampling(Some(s), "sampling").unwrap_err()), "sampling.noise.values");
+        assert_eq!(field_of(sampling(Some(s), "sampling", &model_limits()).unwrap_err()), "sampling.noise.values");
         let huge = vec![u32::MAX; 3];
         let s = pb::Sampling { seed: None, noise: Some(pb::Tensor { shape: huge, values: vec![] }), num_steps: 0 };
-        assert_eq!(field_of(sampling(Some(s), "sampling").unwrap_err()), "sampling.noise.shape");
+        assert_eq!(field_of(sampling(Some(s), "sampling", &model_limits()).unwrap_err()), "sampling.noise.shape");
         let s = pb::Sampling { seed: Some(3), noise: None, num_steps: 4 };
         assert_eq!(
-            sampling(Some(s), "sampling").expect("ok"),
+            sampling(Some(s), "sampling", &model_limits()).expect("ok"),
             Sampling { seed: Some(3), noise: None, num_steps: Some(4) }
         );
     }

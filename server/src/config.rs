@@ -10,7 +10,7 @@ use a4a_models::LoadOptions;
 use candle_core::Device;
 use serde::Deserialize;
 
-use crate::api::RequestLimits;
+use crate::api::{self, RequestLimits};
 use crate::batcher::BatchLimits;
 use crate::embedded;
 use crate::registry::{ModelSpec, checkpoint_version};
@@ -26,10 +26,7 @@ pub const DEFAULT_MAX_BATCH: usize = 8;
 pub const DEFAULT_MAX_DELAY_MS: u64 = 0;
 /// Default admitted requests per model.
 pub const DEFAULT_QUEUE_CAPACITY: usize = 64;
-/// Default largest image, pixels (4096 × 4096).
-pub const DEFAULT_MAX_IMAGE_PIXELS: u64 = 4096 * 4096;
-/// Default largest message, bytes.
-pub const DEFAULT_MAX_MESSAGE_BYTES: usize = 64 << 20;
+pub use crate::api::{DEFAULT_MAX_IMAGE_PIXELS, DEFAULT_MAX_MESSAGE_BYTES};
 /// Default drain deadline, seconds.
 pub const DEFAULT_DRAIN_TIMEOUT_SECS: f64 = 10.0;
 
@@ -70,6 +67,19 @@ pub struct ServeArgs {
     /// Largest request or response message, bytes.
     #[arg(long, env = "A4A_MAX_MESSAGE_BYTES", default_value_t = DEFAULT_MAX_MESSAGE_BYTES)]
     pub max_message_bytes: usize,
+    /// Largest sum of image pixels in one request, history included (read from the headers
+    /// before decoding).
+    #[arg(long, env = "A4A_MAX_REQUEST_PIXELS", default_value_t = api::DEFAULT_MAX_REQUEST_PIXELS)]
+    pub max_request_pixels: u64,
+    /// Most images in one request, history included.
+    #[arg(long, env = "A4A_MAX_IMAGES", default_value_t = api::DEFAULT_MAX_IMAGES)]
+    pub max_images: usize,
+    /// Longest instruction, UTF-8 bytes (checked before tokenising).
+    #[arg(long, env = "A4A_MAX_INSTRUCTION_BYTES", default_value_t = api::DEFAULT_MAX_INSTRUCTION_BYTES)]
+    pub max_instruction_bytes: usize,
+    /// Largest `sampling.num_steps` (default: 4 × each model's default steps).
+    #[arg(long, env = "A4A_MAX_NUM_STEPS")]
+    pub max_num_steps: Option<usize>,
     /// Requests preprocessed at once across all models (default: the number of CPUs).
     #[arg(long, env = "A4A_PREPROCESS_THREADS")]
     pub preprocess_threads: Option<usize>,
@@ -288,10 +298,21 @@ impl ServeArgs {
             )));
         }
         let defaults = ServerOptions::default();
+        let limits = RequestLimits {
+            max_image_pixels: self.max_image_pixels,
+            max_request_pixels: self.max_request_pixels,
+            max_images: self.max_images,
+            max_instruction_bytes: self.max_instruction_bytes,
+            max_num_steps: self.max_num_steps,
+            max_message_bytes: self.max_message_bytes,
+        };
+        limits.check().map_err(ConfigError::Invalid)?;
+        if self.preprocess_threads == Some(0) {
+            return Err(ConfigError::Invalid("--preprocess-threads must be at least 1".into()));
+        }
         Ok(ServerOptions {
             addr: self.addr,
-            limits: RequestLimits { max_image_pixels: self.max_image_pixels },
-            max_message_bytes: self.max_message_bytes,
+            limits,
             preprocess_threads: self.preprocess_threads.unwrap_or(defaults.preprocess_threads).max(1),
             drain_timeout: Duration::from_secs_f64(self.drain_timeout_secs),
             http2_keepalive: defaults.http2_keepalive,
@@ -440,6 +461,29 @@ mod tests {
                 assert!(e.to_string().contains("embeds no default model"));
             }
         }
+    }
+
+    #[test]
+    fn limits_are_validated_and_passed_on() {
+        for bad in [
+            &["--max-message-bytes", "0"][..],
+            &["--max-images", "0"],
+            &["--max-request-pixels", "0"],
+            &["--max-instruction-bytes", "0"],
+            &["--max-num-steps", "0"],
+            &["--max-num-steps", "1000000000"],
+            &["--preprocess-threads", "0"],
+        ] {
+            let e = args(bad).server_options().expect_err("refused");
+            assert!(e.to_string().contains(bad[0]), "{e} should name {}", bad[0]);
+        }
+        let opts = args(&["--max-images", "3", "--max-num-steps", "20", "--max-instruction-bytes", "100"])
+            .server_options()
+            .expect("valid");
+        assert_eq!(opts.limits.max_images, 3);
+        assert_eq!(opts.limits.max_num_steps, Some(20));
+        assert_eq!(opts.limits.max_instruction_bytes, 100);
+        assert_eq!(opts.limits.max_message_bytes, DEFAULT_MAX_MESSAGE_BYTES);
     }
 
     #[test]

@@ -35,10 +35,8 @@ const WORKER_JOIN_TIMEOUT: Duration = Duration::from_secs(30);
 pub struct ServerOptions {
     /// Address to listen on (port 0 picks a free port; see [`RunningServer::local_addr`]).
     pub addr: SocketAddr,
-    /// Network-facing request limits.
+    /// Request limits, the largest message included.
     pub limits: RequestLimits,
-    /// Largest request and response message, bytes.
-    pub max_message_bytes: usize,
     /// Requests preprocessed at once (decoding, `Policy::prepare`), across all models.
     pub preprocess_threads: usize,
     /// How long a shutdown waits for in-flight requests.
@@ -52,7 +50,6 @@ impl Default for ServerOptions {
         ServerOptions {
             addr: SocketAddr::from(([127, 0, 0, 1], 50051)),
             limits: RequestLimits::default(),
-            max_message_bytes: 64 << 20,
             preprocess_threads: std::thread::available_parallelism().map_or(1, |n| n.get()),
             drain_timeout: Duration::from_secs(10),
             http2_keepalive: Some(Duration::from_secs(30)),
@@ -128,8 +125,8 @@ pub async fn start(models: Vec<ModelSpec>, options: ServerOptions) -> Result<Run
         cancel_streams.clone(),
     );
     let policy_service = PolicyServiceServer::new(api)
-        .max_decoding_message_size(options.max_message_bytes)
-        .max_encoding_message_size(options.max_message_bytes);
+        .max_decoding_message_size(options.limits.max_message_bytes)
+        .max_encoding_message_size(options.limits.max_message_bytes);
 
     let (stop_tx, stop_rx) = oneshot::channel::<()>();
     let incoming = TcpIncoming::from(listener).with_nodelay(Some(true));

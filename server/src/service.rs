@@ -14,7 +14,7 @@ use tokio_stream::wrappers::ReceiverStream;
 use tokio_util::sync::CancellationToken;
 use tonic::{Code, Status};
 
-use crate::api::{self, RequestLimits, micros};
+use crate::api::{self, ModelLimits, RequestLimits, micros};
 use crate::error::ServeError;
 use crate::fit;
 use crate::metrics;
@@ -113,6 +113,16 @@ struct Admitted {
 }
 
 impl Inner {
+    /// The request limits of `model`.
+    fn limits(&self, model: &Model) -> ModelLimits {
+        ModelLimits::new(model.policy.as_ref(), &self.limits)
+    }
+
+    /// `model`'s description with its request limits.
+    fn info(&self, model: &Model) -> pb::ModelInfo {
+        pb::ModelInfo { limits: Some(self.limits(model).to_pb()), ..model.info.clone() }
+    }
+
     fn model(&self, call: &mut Call, name: &str) -> Result<Arc<Model>, ServeError> {
         if self.draining.is_cancelled() {
             return Err(ServeError::Unavailable("the server is shutting down".into()));
@@ -204,7 +214,7 @@ impl PolicyService for PolicyApi {
         request: tonic::Request<pb::ListModelsRequest>,
     ) -> Result<tonic::Response<pb::ListModelsResponse>, Status> {
         let call = Call::new("ListModels", &request);
-        let models = self.inner.registry.models().iter().map(|m| m.info.clone()).collect();
+        let models = self.inner.registry.models().iter().map(|m| self.inner.info(m)).collect();
         call.finish(Ok(tonic::Response::new(pb::ListModelsResponse { models })))
     }
 
@@ -215,7 +225,7 @@ impl PolicyService for PolicyApi {
         let mut call = Call::new("GetModel", &request);
         let result = self.inner.registry.get(&request.get_ref().name).map(|m| {
             call.model = Some(m.name.clone());
-            tonic::Response::new(m.info.clone())
+            tonic::Response::new(self.inner.info(m))
         });
         call.finish(result)
     }
@@ -269,8 +279,9 @@ impl PolicyApi {
         let inner = &self.inner;
         let model = inner.model(call, &req.model)?;
         model.expect_stage(Stage::Action, "Predict")?;
-        let limits = inner.limits;
-        let admitted = inner.admit(model, move || api::action_request(req, &limits)).await?;
+        let limits = inner.limits(&model);
+        let policy = Arc::clone(&model.policy);
+        let admitted = inner.admit(model, move || api::action_request(req, policy.spec(), &limits)).await?;
         let (finished, done) = inner.run_unary(call, admitted).await?;
         let t0 = Instant::now();
         let chunk = api::chunk_to_pb(actions(finished.output)?);
@@ -291,9 +302,10 @@ impl PolicyApi {
         let inner = &self.inner;
         let model = inner.model(call, &req.model)?;
         model.expect_stage(Stage::Action, "PredictStream")?;
-        let limits = inner.limits;
+        let limits = inner.limits(&model);
+        let policy = Arc::clone(&model.policy);
         let Admitted { model, prepared, preprocess, points, reservation } =
-            inner.admit(model, move || api::action_request(req, &limits)).await?;
+            inner.admit(model, move || api::action_request(req, policy.spec(), &limits)).await?;
         let (tx, rx) = mpsc::unbounded_channel();
         reservation.submit(Job {
             prepared,
@@ -320,7 +332,7 @@ impl PolicyApi {
         } else {
             None
         };
-        let limits = inner.limits;
+        let limits = inner.limits(&model);
         let policy = Arc::clone(&model.policy);
         let build = move || api::affordance_request(req, policy.spec(), &limits);
         let admitted = inner.admit(model, build).await?;

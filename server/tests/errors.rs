@@ -124,7 +124,10 @@ async fn unknown_image_encoding() {
 
 #[tokio::test]
 async fn image_above_the_pixel_limit() {
-    let options = ServerOptions { limits: RequestLimits { max_image_pixels: 32 * 32 }, ..Default::default() };
+    let options = ServerOptions {
+        limits: RequestLimits { max_image_pixels: 32 * 32, ..Default::default() },
+        ..Default::default()
+    };
     let s = setup_with(options, Fault::None).await;
     let r = s.predict(valid().png(FRONT, encoded(image::ImageFormat::Png, 33, 32))).await;
     s.expect(r, Code::InvalidArgument, "observation.images[\"front\"]: 33x32 = 1056 pixels exceeds").await;
@@ -132,7 +135,10 @@ async fn image_above_the_pixel_limit() {
 
 #[tokio::test]
 async fn raw_image_above_the_pixel_limit() {
-    let options = ServerOptions { limits: RequestLimits { max_image_pixels: 32 * 32 }, ..Default::default() };
+    let options = ServerOptions {
+        limits: RequestLimits { max_image_pixels: 32 * 32, ..Default::default() },
+        ..Default::default()
+    };
     let s = setup_with(options, Fault::None).await;
     let r = s.predict(valid().rgb8(FRONT, 64, 64, vec![0; 64 * 64 * 3])).await;
     s.expect(r, Code::InvalidArgument, "observation.images[\"front\"]: 64x64 = 4096 pixels exceeds").await;

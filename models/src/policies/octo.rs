@@ -35,13 +35,13 @@ use serde_json::Value;
 use tokenizers::Tokenizer;
 
 use crate::affordance::{self, A4aConfig};
-use crate::checkpoint::{Weights, read_json};
+use crate::checkpoint::{Weights, check_range, read_json};
 use crate::error::{PolicyError, Result};
 use crate::nn::octo::{ModelConfig, ModuleSpec, OctoConfig, OctoInputs, OctoModel, stem_pixels};
 use crate::policies::LoadOptions;
 use crate::policy::{
-    ActionChunk, BatchKey, CameraSpec, Event, EventSink, Family, Image, Instruction, Output, Pixels, PointQuery,
-    Policy, PolicySpec, Prepared, Request, Stage,
+    ActionChunk, BatchKey, CameraSpec, Event, EventSink, Family, Image, Instruction, MAX_CHUNK_SIZE, MAX_NUM_STEPS,
+    MAX_PROMPT_TOKENS, Output, Pixels, PointQuery, Policy, PolicySpec, Prepared, PromptLimit, Request, Stage,
 };
 
 /// Observation window when config.json does not say (Octo 1.5 was trained with 2).
@@ -105,6 +105,10 @@ impl DirConfig {
     pub fn settings(&self, path: &Path) -> Result<Settings> {
         let err = |r: String| PolicyError::checkpoint(path, r);
         let model = OctoConfig::from_model(&self.model).map_err(|r| err(format!("model: {r}")))?;
+        // Zero steps would return the noise; huge values make the warm-up never end.
+        let head = format!("model.heads.{}.kwargs", model.head.name);
+        check_range(path, &format!("{head}.diffusion_steps"), model.head.diffusion_steps, 1..=MAX_NUM_STEPS)?;
+        check_range(path, &format!("{head}.action_horizon"), model.head.action_horizon, 1..=MAX_CHUNK_SIZE)?;
         let ds = self.dataset_kwargs.clone().unwrap_or(Value::Null);
         let window = self
             .window_size
@@ -134,6 +138,7 @@ impl DirConfig {
             .and_then(|k| k.get("max_length"))
             .and_then(Value::as_u64)
             .map_or(DEFAULT_TEXT_TOKENS, |n| n as usize);
+        check_range(path, "text_processor.kwargs.tokenizer_kwargs.max_length", text_tokens, 1..=MAX_PROMPT_TOKENS)?;
         let normalization = match ds.get("action_proprio_normalization_type").and_then(Value::as_str) {
             None | Some("normal") => Normalization::Normal,
             Some("bounds") => Normalization::Bounds,
@@ -697,6 +702,11 @@ fn load_tokenizer(path: &Path, max_length: usize) -> Result<Tokenizer> {
 impl Policy for OctoPolicy {
     fn spec(&self) -> &PolicySpec {
         &self.spec
+    }
+
+    fn prompt_limit(&self) -> Option<PromptLimit> {
+        // The T5 tokenizer truncates to the text processor's max_length, as Octo's does.
+        Some(PromptLimit { max_tokens: self.settings.text_tokens, truncates: true })
     }
 
     fn prepare(&self, req: &Request) -> Result<Prepared> {

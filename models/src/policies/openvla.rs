@@ -31,8 +31,8 @@ use crate::nn::llama::{self, AttentionKind, KvCache, Llama, LlamaConfig, SeqLayo
 use crate::nn::timm_vit::{TimmVit, VitKind};
 use crate::policies::LoadOptions;
 use crate::policy::{
-    ActionChunk, BatchKey, CameraSpec, Event, EventSink, Family, Instruction, Output, PointQuery, Policy, PolicySpec,
-    Prepared, Request, Stage,
+    ActionChunk, BatchKey, CameraSpec, Event, EventSink, Family, Instruction, MAX_PROMPT_TOKENS, Output, PointQuery,
+    Policy, PolicySpec, Prepared, PromptLimit, Request, Stage,
 };
 use crate::preprocess;
 
@@ -71,6 +71,11 @@ fn default_true() -> bool {
     true
 }
 
+/// Prismatic's default `llm_max_length`, the prompt tokenizer's `model_max_length`.
+fn default_llm_max_length() -> usize {
+    2048
+}
+
 /// `OpenVLAConfig` (`config.json`) fields this crate reads.
 #[derive(Debug, Clone, Deserialize)]
 pub struct PrismaticConfig {
@@ -100,6 +105,9 @@ pub struct PrismaticConfig {
     pub norm_stats: BTreeMap<String, DatasetStats>,
     /// The Llama config, holding only what differs from `LlamaConfig`'s defaults.
     pub text_config: LlamaConfig,
+    /// Longest prompt in tokens (the processor's `model_max_length`); longer prompts are refused.
+    #[serde(default = "default_llm_max_length")]
+    pub llm_max_length: usize,
     /// Our extension: whether to apply the 0.9-area centre crop (default: on for OFT and for
     /// checkpoints whose datasets are all LIBERO ones, i.e. trained with image augmentation).
     #[serde(default)]
@@ -469,6 +477,8 @@ pub struct OpenVla {
     stds: [[f32; 3]; 2],
     image_size: usize,
     center_crop: bool,
+    /// `llm_max_length`: bounds the prompt, hence the T × T attention of a request.
+    max_prompt_tokens: usize,
     device: Device,
 }
 
@@ -647,6 +657,7 @@ pub fn load(dir: &Path, opts: &LoadOptions, oft: bool) -> Result<OpenVla> {
             format!("image_resize_strategy {:?} is not supported (resize-naive only)", cfg.image_resize_strategy),
         ));
     }
+    checkpoint::check_range(&config_path, "llm_max_length", cfg.llm_max_length, 1..=MAX_PROMPT_TOKENS)?;
     let image_size = match cfg.image_sizes.as_slice() {
         [h, w] if h == w => *h,
         other => return Err(PolicyError::checkpoint(&config_path, format!("image_sizes {other:?}: expected [S, S]"))),
@@ -750,6 +761,7 @@ pub fn load(dir: &Path, opts: &LoadOptions, oft: bool) -> Result<OpenVla> {
             stds,
             image_size,
             center_crop,
+            max_prompt_tokens: cfg.llm_max_length,
             device,
         });
     }
@@ -852,6 +864,7 @@ pub fn load(dir: &Path, opts: &LoadOptions, oft: bool) -> Result<OpenVla> {
         stds,
         image_size,
         center_crop,
+        max_prompt_tokens: cfg.llm_max_length,
         device,
     })
 }
@@ -876,9 +889,22 @@ impl OpenVla {
         self.center_crop
     }
 
-    /// The prompt ids of an instruction: BOS + prompt, always ending in `▁`.
+    /// The prompt ids of an instruction: BOS + prompt, always ending in `▁`; prompts longer
+    /// than `llm_max_length` tokens are refused.
     pub fn prompt_ids(&self, instruction: &Instruction) -> Result<Vec<u32>> {
         let field = "observation.instruction";
+        let max = self.max_prompt_tokens;
+        let too_long = |n: usize| {
+            PolicyError::invalid(
+                field,
+                format!("{n} prompt tokens exceeds the model's limit of {max} (llm_max_length)"),
+            )
+        };
+        if let Instruction::Tokens { ids, .. } = instruction
+            && ids.len() > max
+        {
+            return Err(too_long(ids.len()));
+        }
         let mut ids: Vec<u32> = match instruction {
             Instruction::Text(text) => {
                 let prompt = format!("{PROMPT_PREFIX}{}{PROMPT_SUFFIX}", text.to_lowercase());
@@ -911,6 +937,9 @@ impl OpenVla {
         }
         if ids.last() != Some(&self.space_token) {
             ids.push(self.space_token);
+        }
+        if ids.len() > max {
+            return Err(too_long(ids.len()));
         }
         Ok(ids)
     }
@@ -1195,6 +1224,10 @@ impl Policy for OpenVla {
         // Prompts of any length share a batch (left padding); only the decoded length must agree.
         let key = BatchKey(vec![stats.action.dim() as u64]);
         Ok(Prepared::new(key, Job { pixels, ids, unnorm_key, proprio, points: None }))
+    }
+
+    fn prompt_limit(&self) -> Option<PromptLimit> {
+        Some(PromptLimit { max_tokens: self.max_prompt_tokens, truncates: false })
     }
 
     fn forward(&self, batch: &[&Prepared], events: &mut dyn EventSink) -> Result<Vec<Output>> {

@@ -27,14 +27,14 @@ use serde::{Deserialize, Deserializer};
 
 use super::lerobot::{Normalizer, POSTPROCESSOR_FILE, PREPROCESSOR_FILE, Pipeline};
 use crate::affordance::{self, A4aConfig};
-use crate::checkpoint::{Weights, read_json, safetensors_files};
+use crate::checkpoint::{Weights, check_range, read_json, safetensors_files};
 use crate::error::{PolicyError, Result};
 use crate::nn::attention::{additive_mask, block_mask};
 use crate::nn::gemma::{self, Gemma, LayerKv};
 use crate::nn::siglip::{VisionConfig, VisionTransformer};
 use crate::policy::{
-    ActionChunk, BatchKey, CameraSpec, Event, EventSink, Family, Instruction, Output, PointQuery, Policy, PolicySpec,
-    Prepared, Request, Stage,
+    ActionChunk, BatchKey, CameraSpec, Event, EventSink, Family, Instruction, MAX_CHUNK_SIZE, MAX_NUM_STEPS,
+    MAX_PROMPT_TOKENS, Output, PointQuery, Policy, PolicySpec, Prepared, PromptLimit, Request, Stage,
 };
 use crate::preprocess;
 
@@ -841,6 +841,9 @@ impl Pi0Policy {
         if config.use_relative_actions {
             return Err(PolicyError::checkpoint(&config_path, "use_relative_actions is not supported"));
         }
+        // Zero steps would serve the noise itself; huge values make the warm-up never end.
+        check_range(&config_path, "num_inference_steps", config.num_inference_steps, 1..=MAX_NUM_STEPS)?;
+        check_range(&config_path, "chunk_size", config.chunk_size, 1..=MAX_CHUNK_SIZE)?;
         let a4a = A4aConfig::read(&config_path)?;
         let interfaces = match &a4a {
             Some(block) => Interfaces::points(block, variant),
@@ -897,6 +900,12 @@ impl Pi0Policy {
             Variant::Pi05 => 200,
         };
         let max_length = max_length_step.or(config.tokenizer_max_length).unwrap_or(default_len);
+        let length_origin = if max_length_step.is_some() {
+            (dir.join(PREPROCESSOR_FILE), "tokenizer_processor.max_length")
+        } else {
+            (config_path.clone(), "tokenizer_max_length")
+        };
+        check_range(&length_origin.0, length_origin.1, max_length, 1..=MAX_PROMPT_TOKENS)?;
 
         let state_dim = config.feature("STATE").and_then(|f| f.shape.first().copied());
         if let Some(d) = state_dim
@@ -1090,6 +1099,12 @@ impl Pi0Policy {
     fn prompt(&self, req: &Request, template: impl Fn(&str) -> String) -> Result<(Vec<u32>, Vec<bool>)> {
         let vocab = self.model.vocab_size();
         let (tokens, mask) = match &req.observation.instruction {
+            Instruction::Tokens { ids, .. } if ids.len() > self.max_length => {
+                return Err(PolicyError::invalid(
+                    "observation.instruction.tokens",
+                    format!("{} tokens exceeds the model's max_length of {}", ids.len(), self.max_length),
+                ));
+            }
             Instruction::Tokens { ids, mask } => {
                 let tokens = ids
                     .iter()
@@ -1159,6 +1174,11 @@ impl Pi0Policy {
 impl Policy for Pi0Policy {
     fn spec(&self) -> &PolicySpec {
         &self.spec
+    }
+
+    fn prompt_limit(&self) -> Option<PromptLimit> {
+        // The reference tokenizer truncates (and pads) to `max_length`.
+        Some(PromptLimit { max_tokens: self.max_length, truncates: true })
     }
 
     fn prepare(&self, req: &Request) -> Result<Prepared> {
