@@ -126,7 +126,6 @@ fn leaf(payload: &[u8], device: &Device) -> std::result::Result<Tensor, String> 
         other => return Err(format!("dtype is {other}, expected a string")),
     };
     let ValueRef::Binary(data) = data else { return Err("data is not a byte string".into()) };
-    let n: usize = shape.iter().product();
     let (elem, dt) = match dtype {
         "float32" => (4, DType::F32),
         "float64" => (8, DType::F64),
@@ -136,8 +135,12 @@ fn leaf(payload: &[u8], device: &Device) -> std::result::Result<Tensor, String> 
         "uint8" | "bool" => (1, DType::U8),
         other => return Err(format!("unsupported dtype {other:?}")),
     };
-    if data.len() != n * elem {
-        return Err(format!("{} bytes for shape {shape:?} of {dtype} ({} expected)", data.len(), n * elem));
+    // The dims come from the file: a product that overflows is a bad shape, not a panic.
+    let Some(expected) = shape.iter().try_fold(elem, |n: usize, &d| n.checked_mul(d)) else {
+        return Err(format!("shape {shape:?} of {dtype} has too many elements"));
+    };
+    if data.len() != expected {
+        return Err(format!("{} bytes for shape {shape:?} of {dtype} ({expected} expected)", data.len()));
     }
     let t = match dtype {
         "int32" => {

@@ -14,6 +14,7 @@ pub mod nn;
 pub mod policies;
 pub mod policy;
 pub mod preprocess;
+pub mod pt;
 pub mod sampling;
 
 pub use error::{PolicyError, Result};

@@ -51,7 +51,9 @@ pub fn affordance_request(
 ) -> Result<Request, ServeError> {
     let query = req.query.ok_or_else(|| ServeError::invalid("query", "missing; an affordance model needs points"))?;
     let num_points = query.num_points as usize;
-    let valid = if query.valid.is_empty() { vec![true; num_points] } else { query.valid };
+    // The default mask is sized by a wire value: built only for the count the model takes.
+    let takes = spec.affordance.as_ref().is_some_and(|a| a.num_points == num_points);
+    let valid = if query.valid.is_empty() && takes { vec![true; num_points] } else { query.valid };
     let default_horizon = spec.affordance.as_ref().map_or(0, |a| a.horizon);
     let horizon = if req.horizon == 0 { default_horizon } else { req.horizon as usize };
     Ok(Request {

@@ -599,8 +599,7 @@ fn read_head(path: &Path) -> Result<std::sync::Arc<Weights>> {
     if path.extension().is_some_and(|e| e == "safetensors") {
         return Weights::open(&[path.to_path_buf()]);
     }
-    let tensors = candle_core::pickle::read_all_with_key(path, None)
-        .map_err(|e| PolicyError::checkpoint(path, format!("not a readable PyTorch state dict: {e}")))?;
+    let tensors = crate::pt::read_state_dict(path)?;
     let map: HashMap<String, Tensor> =
         tensors.into_iter().map(|(k, t)| (k.strip_prefix("module.").map(str::to_string).unwrap_or(k), t)).collect();
     Ok(Weights::from_tensors(path, map))
