@@ -18,6 +18,19 @@ pub fn read_json<T: DeserializeOwned>(path: &Path) -> Result<T> {
     serde_json::from_str(&text).map_err(|e| PolicyError::checkpoint(path, format!("invalid JSON: {e}")))
 }
 
+/// Reads a `tokenizer.json`; errors name the file.
+///
+/// The `tokenizers` parser panics on some malformed files (its decoder deserializer `expect`s
+/// an inner parse), so the parse runs under `catch_unwind`: a guard around that third-party
+/// parser only, turning a bad file into a checkpoint error instead of a crash.
+pub fn read_tokenizer(path: &Path) -> Result<tokenizers::Tokenizer> {
+    match std::panic::catch_unwind(|| tokenizers::Tokenizer::from_file(path)) {
+        Ok(Ok(tokenizer)) => Ok(tokenizer),
+        Ok(Err(e)) => Err(PolicyError::checkpoint(path, format!("not a readable tokenizer.json: {e}"))),
+        Err(_) => Err(PolicyError::checkpoint(path, "not a readable tokenizer.json: the tokenizers parser failed on it")),
+    }
+}
+
 /// The safetensors files of a model directory: `<stem>.safetensors`, or the shards listed in
 /// `<stem>.safetensors.index.json`.
 pub fn safetensors_files(dir: &Path, stem: &str) -> Result<Vec<PathBuf>> {

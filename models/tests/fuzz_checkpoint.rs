@@ -22,6 +22,9 @@ use rmpv::Value as Msg;
 /// Largest single allocation a load of the tiny fixtures may make; they are at most 3 MB.
 const MAX_ALLOC: usize = 256 << 20;
 
+/// Where proptest records failing cases (committed; replayed first).
+const REGRESSIONS: &str = "proptest-regressions/fuzz_checkpoint.txt";
+
 #[global_allocator]
 static ALLOC: CappedAlloc = CappedAlloc { max: MAX_ALLOC };
 
@@ -78,7 +81,7 @@ fn read_all_weights(path: &Path) {
 }
 
 proptest! {
-    #![proptest_config(config(fuzzing::DEFAULT_CASES))]
+    #![proptest_config(config(fuzzing::DEFAULT_CASES, REGRESSIONS))]
 
     #[test]
     fn safetensors_headers(file in prop::sample::select(SAFETENSORS), m in st_mutation()) {
@@ -216,7 +219,7 @@ fn mutate_msgpack(original: &[u8], m: &MsgMutation) -> Vec<u8> {
 }
 
 proptest! {
-    #![proptest_config(config(fuzzing::DEFAULT_CASES))]
+    #![proptest_config(config(fuzzing::DEFAULT_CASES, REGRESSIONS))]
 
     #[test]
     fn flax_msgpack(m in msg_mutation()) {
@@ -328,7 +331,7 @@ fn mutate_pt(original: &[u8], m: &PtMutation) -> Vec<u8> {
 }
 
 proptest! {
-    #![proptest_config(config(fuzzing::DEFAULT_CASES))]
+    #![proptest_config(config(fuzzing::DEFAULT_CASES, REGRESSIONS))]
 
     #[test]
     fn pytorch_state_dicts(file in prop::sample::select(PT_FILES), m in pt_mutation()) {
@@ -395,7 +398,7 @@ fn load_and_prepare(dir: &Path) {
 }
 
 proptest! {
-    #![proptest_config(config(fuzzing::DEFAULT_CASES))]
+    #![proptest_config(config(fuzzing::DEFAULT_CASES, REGRESSIONS))]
 
     #[test]
     fn checkpoint_directories(
@@ -532,4 +535,33 @@ fn flax_leaf_shape_overflow_is_an_error() {
     let file = encode(&Msg::Map(vec![(Msg::from("kernel"), leaf.to_msg())]));
     let err = flax::decode_tensors(&file, &Device::Cpu).unwrap_err();
     assert!(err.starts_with("kernel: shape [4294967296, 4294967296, 16]"), "{err}");
+}
+
+/// The unmutated directories load and prepare the request the target builds: the mutations
+/// start from inputs that reach every stage of a load.
+#[test]
+fn fixture_directories_load_and_prepare() {
+    for (dir, _) in DIRS {
+        let policy = policies::load(&fixtures().join(dir), &LoadOptions::default()).expect(dir);
+        let req = request_for(policy.spec());
+        policy.spec().validate(&req).expect(dir);
+        policy.prepare(&req).expect(dir);
+    }
+}
+
+/// A tokenizer.json damaged inside its `decoder` block (a byte flipped in transfer, a file
+/// edited by hand): the tokenizers parser panics there instead of returning its syntax error.
+/// Each family's load answers a checkpoint error naming the file.
+#[test]
+fn tokenizer_with_a_broken_decoder_is_an_error() {
+    for dir in ["pi0/pi0_tiny", "openvla/openvla_tiny", "affordance/octo_stage1"] {
+        let scratch = Scratch::copy_of(&fixtures().join(dir), "tok");
+        let path = scratch.0.join("tokenizer.json");
+        let text = std::fs::read_to_string(&path).unwrap();
+        assert!(text.contains("\"decoder\": {"), "{dir}");
+        std::fs::write(&path, text.replacen("\"decoder\": {", "\"decoder\": {,", 1)).unwrap();
+        let err = policies::load(&scratch.0, &LoadOptions::default()).err().expect("refused");
+        assert!(matches!(err, PolicyError::Checkpoint { .. }), "{dir}: {err}");
+        assert!(err.to_string().contains("tokenizer.json"), "{dir}: {err}");
+    }
 }

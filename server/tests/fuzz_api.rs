@@ -18,7 +18,7 @@ use a4a_models::{LoadOptions, Policy, PolicyError};
 use a4a_proto::v1 as pb;
 use a4a_server::ServeError;
 use a4a_server::api::{self, RequestLimits};
-use fuzzing::{CappedAlloc, Mutation, config, fixtures, mutate};
+use fuzzing::{CappedAlloc, config, fixtures, mutate};
 use image::{DynamicImage, ImageFormat};
 use prost::Message;
 use proptest::prelude::*;
@@ -27,6 +27,9 @@ use tonic::Code;
 /// Largest single allocation of one request's conversion and preparation (a 256 × 256 image
 /// and the tiny model's buffers are a few MB).
 const MAX_ALLOC: usize = 64 << 20;
+
+/// Where proptest records failing cases (committed; replayed first).
+const REGRESSIONS: &str = "proptest-regressions/fuzz_api.txt";
 
 #[global_allocator]
 static ALLOC: CappedAlloc = CappedAlloc { max: MAX_ALLOC };
@@ -216,7 +219,7 @@ fn valid_predict() -> pb::PredictRequest {
     pb::PredictRequest {
         model: "pi0_tiny".into(),
         observation: Some(pb::Observation {
-            images: HashMap::from([("observation.images.image".to_string(), image)]),
+            images: HashMap::from([("image".to_string(), image)]),
             state: vec![0.1; 8],
             instruction: "pick up the cup".into(),
             history: vec![],
@@ -227,7 +230,7 @@ fn valid_predict() -> pb::PredictRequest {
 }
 
 proptest! {
-    #![proptest_config(config(fuzzing::DEFAULT_CASES))]
+    #![proptest_config(config(fuzzing::DEFAULT_CASES, REGRESSIONS))]
 
     #[test]
     fn predict_requests(req in predict_request(), other_stage in any::<bool>()) {

@@ -25,6 +25,9 @@ const MAX_PIXELS: u64 = 64 * 64;
 /// a header claiming 60000 × 60000 would ask for.
 const MAX_ALLOC: usize = 8 << 20;
 
+/// Where proptest records failing cases (committed; replayed first).
+const REGRESSIONS: &str = "proptest-regressions/fuzz_images.txt";
+
 #[global_allocator]
 static ALLOC: CappedAlloc = CappedAlloc { max: MAX_ALLOC };
 
@@ -170,7 +173,7 @@ fn check(data: Vec<u8>, encoding: pb::ImageEncoding, width: u32, height: u32) {
 }
 
 proptest! {
-    #![proptest_config(config(fuzzing::DEFAULT_CASES * 2))]
+    #![proptest_config(config(fuzzing::DEFAULT_CASES * 2, REGRESSIONS))]
 
     #[test]
     fn encoded_images(
@@ -196,12 +199,15 @@ proptest! {
 }
 
 /// A PNG whose IHDR claims 60000 × 60000 (CRC intact) is refused from its header, before the
-/// decoder allocates anything for it.
+/// decoder allocates anything for it (the decoder's memory limit or the pixel limit, whichever
+/// looks first; the allocation cap of this binary proves nothing was allocated for it).
 #[test]
 fn huge_png_header_is_refused_before_decoding() {
     let original = Original { format: ImageFormat::Png, width: 8, height: 8, color: 0 };
     let data = damaged(&original, &ImageMutation::PngSize(60_000, 60_000));
     let img = pb::Image { data, encoding: pb::ImageEncoding::Png as i32, width: 0, height: 0 };
     let err = api::image(img, FIELD, &limits()).unwrap_err();
-    assert!(err.to_string().contains("60000x60000"), "{err}");
+    let msg = err.to_string();
+    assert!(msg.starts_with(FIELD), "{msg}");
+    assert!(msg.contains("60000x60000") || msg.contains("Memory limit exceeded"), "{msg}");
 }

@@ -686,8 +686,7 @@ fn load_tokenizer(path: &Path, max_length: usize) -> Result<Tokenizer> {
              in the model directory, or a path given as the tokenizer option",
         ));
     }
-    let mut tok =
-        Tokenizer::from_file(path).map_err(|e| PolicyError::checkpoint(path, format!("not a tokenizer.json: {e}")))?;
+    let mut tok = crate::checkpoint::read_tokenizer(path)?;
     tok.with_padding(None);
     tok.with_truncation(Some(tokenizers::TruncationParams { max_length, ..Default::default() }))
         .map_err(|e| PolicyError::checkpoint(path, e.to_string()))?;

@@ -669,8 +669,7 @@ pub fn load(dir: &Path, opts: &LoadOptions, oft: bool) -> Result<OpenVla> {
     }
 
     let tokenizer_path = opts.tokenizer.clone().unwrap_or_else(|| dir.join("tokenizer.json"));
-    let tokenizer = tokenizers::Tokenizer::from_file(&tokenizer_path)
-        .map_err(|e| PolicyError::checkpoint(&tokenizer_path, format!("not a readable tokenizer: {e}")))?;
+    let tokenizer = checkpoint::read_tokenizer(&tokenizer_path)?;
     let space_token = tokenizer.token_to_id(SPACE_PIECE).ok_or_else(|| {
         PolicyError::checkpoint(&tokenizer_path, format!("no {SPACE_PIECE:?} piece in the vocabulary"))
     })?;

@@ -881,10 +881,7 @@ impl Pi0Policy {
 
         let tokenizer_path = tokenizer.map(Path::to_path_buf).unwrap_or_else(|| dir.join(TOKENIZER_FILE));
         let tokenizer = if tokenizer_path.is_file() {
-            Some(
-                tokenizers::Tokenizer::from_file(&tokenizer_path)
-                    .map_err(|e| PolicyError::checkpoint(&tokenizer_path, e.to_string()))?,
-            )
+            Some(crate::checkpoint::read_tokenizer(&tokenizer_path)?)
         } else if tokenizer.is_some() {
             return Err(PolicyError::checkpoint(&tokenizer_path, "tokenizer file not found"));
         } else {

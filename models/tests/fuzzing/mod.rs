@@ -8,18 +8,25 @@ use std::path::{Path, PathBuf};
 
 use proptest::prelude::*;
 use proptest::sample::Index;
-use proptest::test_runner::Config;
+use proptest::test_runner::{Config, FileFailurePersistence};
 use serde_json::Value;
 
 /// Cases per target when `PROPTEST_CASES` is not set: enough to exercise every mutation kind
 /// on every file in a CI run, small enough for all targets together to stay under a minute.
-pub const DEFAULT_CASES: u32 = 32;
+pub const DEFAULT_CASES: u32 = 64;
 
 /// The proptest configuration of a target: `PROPTEST_CASES` (or `default_cases`), shrinking
-/// bounded so that a failure found late still reports promptly.
-pub fn config(default_cases: u32) -> Config {
+/// bounded so that a failure found late still reports promptly, failures recorded in
+/// `regressions` (relative to the crate, `proptest-regressions/<test file>.txt`) and replayed
+/// first on every run.
+pub fn config(default_cases: u32, regressions: &'static str) -> Config {
     let cases = std::env::var("PROPTEST_CASES").ok().and_then(|v| v.parse().ok()).unwrap_or(default_cases);
-    Config { cases, max_shrink_iters: 256, ..Config::default() }
+    Config {
+        cases,
+        max_shrink_iters: 256,
+        failure_persistence: Some(Box::new(FileFailurePersistence::Direct(regressions))),
+        ..Config::default()
+    }
 }
 
 /// A global allocator that refuses any single allocation over `max` bytes. The refusal is
