@@ -27,7 +27,9 @@ pub fn read_tokenizer(path: &Path) -> Result<tokenizers::Tokenizer> {
     match std::panic::catch_unwind(|| tokenizers::Tokenizer::from_file(path)) {
         Ok(Ok(tokenizer)) => Ok(tokenizer),
         Ok(Err(e)) => Err(PolicyError::checkpoint(path, format!("not a readable tokenizer.json: {e}"))),
-        Err(_) => Err(PolicyError::checkpoint(path, "not a readable tokenizer.json: the tokenizers parser failed on it")),
+        Err(_) => {
+            Err(PolicyError::checkpoint(path, "not a readable tokenizer.json: the tokenizers parser failed on it"))
+        }
     }
 }
 

@@ -143,7 +143,8 @@ fn tensor_record(value: Object) -> std::result::Result<Option<Record>, String> {
         return Ok(None);
     }
     let mut parts = tuple(args, "_rebuild_tensor_v2 arguments")?.into_iter();
-    let (Some(storage), Some(offset), Some(size), Some(stride)) = (parts.next(), parts.next(), parts.next(), parts.next())
+    let (Some(storage), Some(offset), Some(size), Some(stride)) =
+        (parts.next(), parts.next(), parts.next(), parts.next())
     else {
         return Err("_rebuild_tensor_v2 needs (storage, offset, size, stride)".into());
     };

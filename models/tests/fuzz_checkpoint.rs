@@ -273,7 +273,10 @@ const PICKLE_SNIPPETS: &[&[u8]] = &[
 /// One opcode of a generated pickle (the ones candle's reader knows, with edge-case operands).
 fn pickle_op() -> impl Strategy<Value = Vec<u8>> {
     let simple = prop::sample::select(
-        &[b'(', b')', b']', b'}', b'd', b'N', 0x88, 0x89, b't', 0x85, 0x86, 0x87, b'R', b'b', 0x81, b'a', b'e', b's', b'u', b'Q'][..],
+        &[
+            b'(', b')', b']', b'}', b'd', b'N', 0x88, 0x89, b't', 0x85, 0x86, 0x87, b'R', b'b', 0x81, b'a', b'e', b's',
+            b'u', b'Q',
+        ][..],
     );
     prop_oneof![
         4 => simple.prop_map(|op| vec![op]),
@@ -347,12 +350,12 @@ proptest! {
 
 /// Checkpoint directories and the JSON files (and tokenizer) of each that a load reads.
 const DIRS: &[(&str, &[&str])] = &[
-    (
-        "pi0/pi0_tiny",
-        &["config.json", "policy_preprocessor.json", "policy_postprocessor.json", "tokenizer.json"],
-    ),
+    ("pi0/pi0_tiny", &["config.json", "policy_preprocessor.json", "policy_postprocessor.json", "tokenizer.json"]),
     ("affordance/pi05_stage1", &["config.json", "policy_preprocessor.json", "tokenizer.json"]),
-    ("openvla/openvla_tiny", &["config.json", "preprocessor_config.json", "model.safetensors.index.json", "tokenizer.json"]),
+    (
+        "openvla/openvla_tiny",
+        &["config.json", "preprocessor_config.json", "model.safetensors.index.json", "tokenizer.json"],
+    ),
     ("openvla/oft_tiny", &["config.json", "dataset_statistics.json", "preprocessor_config.json"]),
     ("octo/octo_tiny", &["config.json", "dataset_statistics.json"]),
     ("affordance/octo_stage1", &["config.json", "tokenizer.json"]),

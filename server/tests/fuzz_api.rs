@@ -20,8 +20,8 @@ use a4a_server::ServeError;
 use a4a_server::api::{self, RequestLimits};
 use fuzzing::{CappedAlloc, config, fixtures, mutate};
 use image::{DynamicImage, ImageFormat};
-use prost::Message;
 use proptest::prelude::*;
+use prost::Message;
 use tonic::Code;
 
 /// Largest single allocation of one request's conversion and preparation (a 256 × 256 image
@@ -119,11 +119,12 @@ fn pb_image() -> impl Strategy<Value = pb::Image> {
         let len = ((w * h * 3) as i64 + off).max(0) as usize;
         pb::Image { data: vec![128; len], encoding: pb::ImageEncoding::Rgb8 as i32, width: w, height: h }
     });
-    let file = (prop::sample::select(&[ImageFormat::Png, ImageFormat::Jpeg][..]), 1u32..24, 1u32..24, 0i32..5, size(), size())
-        .prop_map(|(f, w, h, enc, dw, dh)| {
-            let (dw, dh) = if enc % 2 == 0 { (0, 0) } else { (dw, dh) };
-            pb::Image { data: encoded(f, w, h), encoding: enc, width: dw, height: dh }
-        });
+    let file =
+        (prop::sample::select(&[ImageFormat::Png, ImageFormat::Jpeg][..]), 1u32..24, 1u32..24, 0i32..5, size(), size())
+            .prop_map(|(f, w, h, enc, dw, dh)| {
+                let (dw, dh) = if enc % 2 == 0 { (0, 0) } else { (dw, dh) };
+                pb::Image { data: encoded(f, w, h), encoding: enc, width: dw, height: dh }
+            });
     let junk = (prop::collection::vec(any::<u8>(), 0..64), -2i32..6, size(), size())
         .prop_map(|(data, encoding, width, height)| pb::Image { data, encoding, width, height });
     prop_oneof![2 => raw, 2 => file, 1 => junk]
@@ -161,7 +162,8 @@ fn observation() -> impl Strategy<Value = Option<pb::Observation>> {
 }
 
 fn sampling() -> impl Strategy<Value = Option<pb::Sampling>> {
-    let shape = prop::collection::vec(prop_oneof![3 => prop::sample::select(&[0u32, 1, 32, 50][..]), 1 => size()], 0..4);
+    let shape =
+        prop::collection::vec(prop_oneof![3 => prop::sample::select(&[0u32, 1, 32, 50][..]), 1 => size()], 0..4);
     let noise = prop_oneof![
         2 => Just(None),
         2 => (shape, floats(64)).prop_map(|(shape, values)| Some(pb::Tensor { shape, values })),
@@ -190,15 +192,15 @@ fn count() -> impl Strategy<Value = u32> {
 fn affordance_request() -> impl Strategy<Value = pb::AffordanceRequest> {
     // The stage-one fixture takes N = 8 points over C = 2 frames and predicts H = 4 steps.
     let query = (count(), count(), any::<bool>(), 0usize..3).prop_flat_map(|(n, c, consistent, valid)| {
-        let xyz_len = if consistent { (n as usize).saturating_mul(c as usize).saturating_mul(3).min(1 << 12) } else { 7 };
+        let xyz_len =
+            if consistent { (n as usize).saturating_mul(c as usize).saturating_mul(3).min(1 << 12) } else { 7 };
         let valid_len = match valid {
             0 => 0,
             1 => (n as usize).min(1 << 12),
             _ => 3,
         };
-        (prop::collection::vec(float(), xyz_len), prop::collection::vec(any::<bool>(), valid_len)).prop_map(
-            move |(xyz, valid)| pb::PointTracks { num_points: n, frames: c, xyz, valid },
-        )
+        (prop::collection::vec(float(), xyz_len), prop::collection::vec(any::<bool>(), valid_len))
+            .prop_map(move |(xyz, valid)| pb::PointTracks { num_points: n, frames: c, xyz, valid })
     });
     (observation(), prop_oneof![9 => query.prop_map(Some), 1 => Just(None)], count(), sampling()).prop_map(
         |(observation, query, horizon, sampling)| pb::AffordanceRequest {
