@@ -609,8 +609,7 @@ fn read_head(path: &Path) -> Result<std::sync::Arc<Weights>> {
     if path.extension().is_some_and(|e| e == "safetensors") {
         return Weights::open(&[path.to_path_buf()]);
     }
-    let tensors = candle_core::pickle::read_all_with_key(path, None)
-        .map_err(|e| PolicyError::checkpoint(path, format!("not a readable PyTorch state dict: {e}")))?;
+    let tensors = crate::pt::read_state_dict(path)?;
     let map: HashMap<String, Tensor> =
         tensors.into_iter().map(|(k, t)| (k.strip_prefix("module.").map(str::to_string).unwrap_or(k), t)).collect();
     Ok(Weights::from_tensors(path, map))
@@ -681,8 +680,7 @@ pub fn load(dir: &Path, opts: &LoadOptions, oft: bool) -> Result<OpenVla> {
     }
 
     let tokenizer_path = opts.tokenizer.clone().unwrap_or_else(|| dir.join("tokenizer.json"));
-    let tokenizer = tokenizers::Tokenizer::from_file(&tokenizer_path)
-        .map_err(|e| PolicyError::checkpoint(&tokenizer_path, format!("not a readable tokenizer: {e}")))?;
+    let tokenizer = checkpoint::read_tokenizer(&tokenizer_path)?;
     let space_token = tokenizer.token_to_id(SPACE_PIECE).ok_or_else(|| {
         PolicyError::checkpoint(&tokenizer_path, format!("no {SPACE_PIECE:?} piece in the vocabulary"))
     })?;
