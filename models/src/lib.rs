@@ -17,7 +17,7 @@ pub mod preprocess;
 pub mod sampling;
 
 pub use error::{PolicyError, Result};
-pub use policies::{LoadOptions, load};
+pub use policies::{LoadOptions, load, parse_dtype, peak_rss_bytes};
 pub use policy::{
     ActionChunk, AffordanceSpec, BatchKey, CameraSpec, Event, EventSink, Family, Frame, Image, Instruction, NoEvents,
     Noise, Observation, Output, Pixels, PointQuery, PointTracks, Policy, PolicySpec, Prepared, Request, Sampling,

@@ -9,6 +9,8 @@ use a4a_models::{LoadOptions, Prepared};
 use anyhow::Context;
 use clap::Args;
 
+use crate::config::{parse_device, parse_dtype};
+
 /// Arguments of `a4a-server bench`.
 #[derive(Args, Debug)]
 pub struct BenchArgs {
@@ -27,16 +29,27 @@ pub struct BenchArgs {
     /// Denoising steps (stochastic models).
     #[arg(long)]
     num_steps: Option<usize>,
+    /// Device: `cpu` or `cuda:N`.
+    #[arg(long, default_value = "cpu")]
+    device: String,
+    /// Compute dtype: `f32`, `bf16` or `f16`.
+    #[arg(long, default_value = "f32")]
+    dtype: String,
 }
 
 /// Runs the command.
 pub fn run(args: BenchArgs) -> anyhow::Result<()> {
-    let policy = a4a_models::load(&args.model, &LoadOptions::default())
-        .with_context(|| format!("loading {}", args.model.display()))?;
+    let device = parse_device(&args.device)?;
+    let opts = LoadOptions { device: device.clone(), dtype: parse_dtype(&args.dtype)?, ..Default::default() };
+    let t0 = Instant::now();
+    let policy =
+        a4a_models::load(&args.model, &opts).with_context(|| format!("loading {}", args.model.display()))?;
+    let load_s = t0.elapsed().as_secs_f64();
+    let load_peak_rss = a4a_models::peak_rss_bytes();
     let opts = BatchOptions { seed: Some(0), num_steps: args.num_steps, ..Default::default() };
     let requests = batch_io::read_requests(&args.inputs, policy.as_ref(), &opts)?;
     let mut times = Vec::with_capacity(args.iters);
-    candle_core::Device::Cpu.with_context(|| -> anyhow::Result<()> {
+    device.with_context(|| -> anyhow::Result<()> {
         for i in 0..args.warmup + args.iters {
             let t0 = Instant::now();
             let prepared: Vec<Prepared> = requests.iter().map(|r| policy.prepare(r)).collect::<Result<_, _>>()?;
@@ -53,6 +66,11 @@ pub fn run(args: BenchArgs) -> anyhow::Result<()> {
     let mean = times.iter().sum::<f64>() / times.len().max(1) as f64;
     let line = serde_json::json!({
         "model": args.model.display().to_string(),
+        "device": args.device,
+        "dtype": policy.spec().dtype,
+        "load_s": load_s,
+        "load_peak_rss_bytes": load_peak_rss,
+        "peak_rss_bytes": a4a_models::peak_rss_bytes(),
         "batch": requests.len(),
         "num_steps": args.num_steps.or(policy.spec().num_steps),
         "iters": times.len(),

@@ -7,7 +7,7 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use a4a_models::LoadOptions;
-use candle_core::Device;
+use candle_core::{DType, Device};
 use serde::Deserialize;
 
 use crate::api::RequestLimits;
@@ -55,6 +55,9 @@ pub struct ServeArgs {
     /// Device for models that name none: `cpu` or `cuda:N`.
     #[arg(long, env = "A4A_DEVICE", default_value = "cpu")]
     pub device: String,
+    /// Compute dtype for models that name none: `f32`, `bf16` or `f16`.
+    #[arg(long, env = "A4A_DTYPE", default_value = "f32")]
+    pub dtype: String,
     /// Largest batch, for models that set none.
     #[arg(long, env = "A4A_MAX_BATCH", default_value_t = DEFAULT_MAX_BATCH)]
     pub max_batch: usize,
@@ -134,6 +137,8 @@ pub struct ModelEntry {
     pub path: PathBuf,
     /// `cpu` or `cuda:N`.
     pub device: Option<String>,
+    /// `f32`, `bf16` or `f16`.
+    pub dtype: Option<String>,
     /// Largest batch.
     pub max_batch: Option<usize>,
     /// Milliseconds the oldest queued job waits for company.
@@ -192,6 +197,12 @@ pub fn parse_device(s: &str) -> Result<Device, ConfigError> {
     }
 }
 
+/// Parses `f32` / `bf16` / `f16` (LeRobot's `float32` / `bfloat16` / `float16` too).
+pub fn parse_dtype(s: &str) -> Result<DType, ConfigError> {
+    a4a_models::parse_dtype(s)
+        .ok_or_else(|| ConfigError::Invalid(format!("dtype {s:?}: expected f32, bf16 or f16")))
+}
+
 /// Where a model comes from.
 #[derive(Debug, Clone, PartialEq)]
 pub enum ModelSource {
@@ -210,6 +221,8 @@ pub struct PlannedModel {
     pub source: ModelSource,
     /// Device name.
     pub device: String,
+    /// Compute dtype name.
+    pub dtype: String,
     /// Batching limits.
     pub batching: BatchLimits,
     /// Tokenizer override.
@@ -236,6 +249,7 @@ impl ServeArgs {
                 name: m.name.clone(),
                 source: ModelSource::Dir(m.path.clone()),
                 device: m.device.clone().unwrap_or_else(|| self.device.clone()),
+                dtype: m.dtype.clone().unwrap_or_else(|| self.dtype.clone()),
                 batching: BatchLimits {
                     max_batch: m.max_batch.unwrap_or(defaults.max_batch),
                     max_delay: m.max_delay_ms.map_or(defaults.max_delay, Duration::from_millis),
@@ -258,6 +272,7 @@ impl ServeArgs {
                 name,
                 source: ModelSource::Dir(dir),
                 device: self.device.clone(),
+                dtype: self.dtype.clone(),
                 batching: defaults,
                 tokenizer: None,
                 unnorm_key: None,
@@ -269,6 +284,7 @@ impl ServeArgs {
                     name: name.to_string(),
                     source: ModelSource::Embedded(name.to_string()),
                     device: self.device.clone(),
+                    dtype: self.dtype.clone(),
                     batching: defaults,
                     tokenizer: None,
                     unnorm_key: None,
@@ -312,6 +328,7 @@ fn validate_plan(plan: &[PlannedModel]) -> Result<(), ConfigError> {
         if plan[..i].iter().any(|o| o.name == m.name) {
             return Err(ConfigError::Invalid(format!("model name {:?} is used twice", m.name)));
         }
+        parse_dtype(&m.dtype).map_err(|e| ConfigError::Invalid(format!("model {:?}: {e}", m.name)))?;
         if m.batching.max_batch == 0 || m.batching.queue_capacity == 0 {
             return Err(ConfigError::Invalid(format!(
                 "model {:?}: max_batch and queue_capacity must be at least 1",
@@ -340,8 +357,12 @@ pub fn load(plan: &[PlannedModel], embedded: Option<&embedded::Materialized>) ->
         let load_err =
             |error| ConfigError::Load { name: m.name.clone(), source_path: source.clone(), error: Box::new(error) };
         let device = parse_device(&m.device)?;
-        let opts =
-            LoadOptions { device: device.clone(), tokenizer: m.tokenizer.clone(), unnorm_key: m.unnorm_key.clone() };
+        let opts = LoadOptions {
+            device: device.clone(),
+            tokenizer: m.tokenizer.clone(),
+            unnorm_key: m.unnorm_key.clone(),
+            dtype: parse_dtype(&m.dtype)?,
+        };
         let t0 = std::time::Instant::now();
         let policy = a4a_models::load(&dir, &opts).map_err(load_err)?;
         let version = checkpoint_version(&dir).map_err(load_err)?;
@@ -351,7 +372,9 @@ pub fn load(plan: &[PlannedModel], embedded: Option<&embedded::Materialized>) ->
             family = %policy.spec().family,
             stage = %policy.spec().stage,
             version = %version,
+            dtype = %policy.spec().dtype,
             secs = t0.elapsed().as_secs_f64(),
+            peak_rss_bytes = a4a_models::peak_rss_bytes().unwrap_or(0),
             "loaded"
         );
         specs.push(ModelSpec {
@@ -440,6 +463,21 @@ mod tests {
                 assert!(e.to_string().contains("embeds no default model"));
             }
         }
+    }
+
+    #[test]
+    fn dtype_per_model_from_toml_or_the_flag() {
+        let text = "[[models]]\nname = \"a\"\npath = \"x\"\ndtype = \"bf16\"\n[[models]]\nname = \"b\"\npath = \"y\"\n";
+        let file = FileConfig::parse(text, Path::new("m.toml")).expect("parses");
+        let plan = args(&["--dtype", "f16"]).plan(Some(&file)).expect("valid");
+        assert_eq!((plan[0].dtype.as_str(), plan[1].dtype.as_str()), ("bf16", "f16"));
+        assert_eq!(args(&[]).plan(Some(&file)).expect("valid")[1].dtype, "f32");
+        let bad = "[[models]]\nname = \"a\"\npath = \"x\"\ndtype = \"int8\"\n";
+        let file = FileConfig::parse(bad, Path::new("m.toml")).expect("parses");
+        let err = args(&[]).plan(Some(&file)).expect_err("int8 is no dtype").to_string();
+        assert!(err.contains("model \"a\"") && err.contains("int8"), "{err}");
+        assert!(matches!(parse_dtype("bfloat16"), Ok(DType::BF16)));
+        assert!(matches!(parse_dtype("f32"), Ok(DType::F32)));
     }
 
     #[test]

@@ -10,6 +10,8 @@ use a4a_models::batch_io::{self, BatchOptions};
 use anyhow::Context;
 use clap::Args;
 
+use crate::config::{parse_device, parse_dtype};
+
 /// Arguments of `a4a-server predict`.
 #[derive(Args, Debug)]
 pub struct PredictArgs {
@@ -37,15 +39,33 @@ pub struct PredictArgs {
     /// Future steps for affordance models (default: the model's horizon).
     #[arg(long)]
     horizon: Option<usize>,
+    /// Device: `cpu` or `cuda:N`.
+    #[arg(long, default_value = "cpu")]
+    device: String,
+    /// Compute dtype: `f32`, `bf16` or `f16`.
+    #[arg(long, default_value = "f32")]
+    dtype: String,
 }
 
 /// Runs the command.
 pub fn run(args: PredictArgs) -> anyhow::Result<()> {
-    let opts =
-        LoadOptions { tokenizer: args.tokenizer.clone(), unnorm_key: args.unnorm_key.clone(), ..Default::default() };
+    let device = parse_device(&args.device)?;
+    let opts = LoadOptions {
+        device: device.clone(),
+        tokenizer: args.tokenizer.clone(),
+        unnorm_key: args.unnorm_key.clone(),
+        dtype: parse_dtype(&args.dtype)?,
+    };
     let t0 = Instant::now();
     let policy = a4a_models::load(&args.model, &opts).with_context(|| format!("loading {}", args.model.display()))?;
-    tracing::info!(model = %args.model.display(), family = %policy.spec().family, secs = t0.elapsed().as_secs_f64(), "loaded");
+    tracing::info!(
+        model = %args.model.display(),
+        family = %policy.spec().family,
+        dtype = %policy.spec().dtype,
+        secs = t0.elapsed().as_secs_f64(),
+        peak_rss_bytes = a4a_models::peak_rss_bytes().unwrap_or(0),
+        "loaded"
+    );
     let batch_opts = BatchOptions {
         seed: args.seed,
         num_steps: args.num_steps,
@@ -54,7 +74,7 @@ pub fn run(args: PredictArgs) -> anyhow::Result<()> {
     };
     let requests = batch_io::read_requests(&args.inputs, policy.as_ref(), &batch_opts)?;
     let t1 = Instant::now();
-    let outputs = candle_core::Device::Cpu.with_context(|| batch_io::run_requests(policy.as_ref(), &requests))?;
+    let outputs = device.with_context(|| batch_io::run_requests(policy.as_ref(), &requests))?;
     tracing::info!(batch = requests.len(), secs = t1.elapsed().as_secs_f64(), "ran");
     batch_io::write_outputs(&args.out, &outputs)?;
     Ok(())

@@ -80,3 +80,39 @@ fn seed_makes_sampled_noise_reproducible() -> Result<()> {
     ensure!(max_diff(&a, &c)? > 1e-3, "different seeds, same actions");
     Ok(())
 }
+
+/// `--dtype bf16` reaches the model: the runner's OUT matches lerobot run in bfloat16 (the bar
+/// of `models/tests/pi0_bf16.rs`, where it is justified).
+#[test]
+fn runner_in_bf16_matches_lerobot_in_bf16() -> Result<()> {
+    let name = "pi0_batch2";
+    let out_path = tmp("bf16");
+    let inputs = fixtures().join(format!("cases/{name}.in.safetensors"));
+    let out = predict(&fixtures().join("pi0_tiny"), &inputs, &out_path, &["--dtype", "bf16", "--device", "cpu"])?;
+    std::fs::remove_file(&out_path).ok();
+    let want =
+        candle_core::safetensors::load(fixtures().join(format!("cases/{name}.bf16.expected.safetensors")), &Device::Cpu)?;
+    let d = max_diff(&out["action"], &want["action"])?;
+    ensure!(d <= 5e-4, "{name}: bf16 runner actions differ from lerobot's bf16 by {d}");
+    Ok(())
+}
+
+/// A dtype or device the runner cannot use is refused before anything runs, naming the value.
+#[test]
+fn runner_refuses_unknown_dtypes_and_devices() -> Result<()> {
+    let inputs = fixtures().join("cases/pi0_batch2.in.safetensors");
+    for (flag, value) in [("--dtype", "int8"), ("--device", "tpu")] {
+        let out = Command::new(env!("CARGO_BIN_EXE_a4a-server"))
+            .args(["predict", "--model"])
+            .arg(fixtures().join("pi0_tiny"))
+            .arg("--inputs")
+            .arg(&inputs)
+            .arg("--out")
+            .arg(tmp("refused"))
+            .args([flag, value])
+            .output()?;
+        let stderr = String::from_utf8_lossy(&out.stderr);
+        ensure!(!out.status.success() && stderr.contains(value), "{flag} {value}: {stderr}");
+    }
+    Ok(())
+}

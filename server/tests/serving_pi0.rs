@@ -171,3 +171,19 @@ async fn with_no_model_configured_the_embedded_default_serves_pi0_and_pi05() {
     drop(embedded);
     assert!(!dir.exists(), "the embedded checkpoints are cleaned up");
 }
+
+/// `--dtype bf16` applies to the embedded default too, and GetModel says so.
+#[tokio::test]
+async fn serve_with_dtype_bf16_reports_it_and_answers() {
+    let args = Cli::try_parse_from(["serve", "--dtype", "bf16"]).unwrap().serve;
+    let plan = args.plan(None).unwrap();
+    let embedded = a4a_server::embedded::Materialized::create().unwrap();
+    let specs = a4a_server::config::load(&plan, Some(&embedded)).unwrap();
+    let (server, client) = common::serve_with(specs, args.server_options().unwrap()).await;
+    for m in client.list_models().await.unwrap() {
+        assert_eq!(client.model_info(&m.name).await.unwrap().dtype, "bf16", "{}", m.name);
+        let chunk = client.predict(&m.name, observation(2)).await.unwrap();
+        assert!(chunk.values.iter().all(|v| v.is_finite()));
+    }
+    server.shutdown().await.unwrap();
+}

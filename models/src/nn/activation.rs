@@ -11,8 +11,8 @@
 //! - the tanh form as `0.5x(1 + tanh z) = x·σ(2z)`, z = √(2/π)(x + 0.044715x³), with σ from the
 //!   softmax kernel's exponential of a non-positive argument (~1 ulp), so it never overflows.
 //!
-//! Large tensors are split over candle's thread count. Other devices and dtypes use candle's
-//! kernels.
+//! Large tensors are split over candle's thread count. Half-precision CPU inputs run through the
+//! same kernels widened to F32; other devices use candle's kernels.
 
 use candle_core::{CpuStorage, CustomOp1, DType, Layout, Result, Shape, Tensor};
 
@@ -83,7 +83,15 @@ impl CustomOp1 for Gelu {
 }
 
 fn apply(xs: &Tensor, op: &Gelu, fallback: impl Fn(&Tensor) -> Result<Tensor>) -> Result<Tensor> {
-    if xs.device().is_cpu() && xs.dtype() == DType::F32 { xs.contiguous()?.apply_op1_no_bwd(op) } else { fallback(xs) }
+    match (xs.device().is_cpu(), xs.dtype()) {
+        (true, DType::F32) => xs.contiguous()?.apply_op1_no_bwd(op),
+        // candle's CPU half-precision GELU rounds after every operation; PyTorch computes in
+        // F32 and rounds once, which widening around the F32 kernel reproduces.
+        (true, dtype @ (DType::BF16 | DType::F16)) => {
+            xs.to_dtype(DType::F32)?.contiguous()?.apply_op1_no_bwd(op)?.to_dtype(dtype)
+        }
+        _ => fallback(xs),
+    }
 }
 
 /// `0.5·x·(1 + erf(x/√2))` (PyTorch's `nn.GELU()`), vectorised for F32 on CPU.
@@ -133,6 +141,23 @@ mod tests {
         assert!(excess(&xs)? <= 0.0);
         let small = Tensor::new(&[-40f32, -6., -1.5, 0.0, 0.3, 2.0, 40.0], &dev)?;
         assert!(excess(&small)? <= 0.0);
+        Ok(())
+    }
+
+    /// Half-precision inputs give the F32 result rounded once, as PyTorch's CPU kernels do.
+    #[test]
+    fn half_precision_gelu_rounds_once() -> Result<()> {
+        let xs = Tensor::randn(0f32, 3., (7, 300), &Device::Cpu)?;
+        for dtype in [DType::BF16, DType::F16] {
+            let xh = xs.to_dtype(dtype)?;
+            for f in [gelu_tanh, gelu_erf] {
+                let got = f(&xh)?;
+                assert_eq!(got.dtype(), dtype);
+                let want = f(&xh.to_dtype(DType::F32)?)?.to_dtype(dtype)?;
+                let d = (got.to_dtype(DType::F32)? - want.to_dtype(DType::F32)?)?.abs()?.max_all()?;
+                assert_eq!(d.to_scalar::<f32>()?, 0.0, "{dtype:?}");
+            }
+        }
         Ok(())
     }
 

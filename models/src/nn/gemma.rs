@@ -3,10 +3,14 @@
 //! grouped/multi-query attention over an explicit additive mask, RoPE from explicit positions,
 //! and an external per-layer K/V prefix that a later pass attends to.
 //!
+//! The stack computes in the dtype of its VarBuilder (inputs are cast to it on entry, as
+//! `PiGemmaModel.forward` does); the norms keep F32 parameters and compute in F32, returning the
+//! stack's dtype (`PiGemmaRMSNorm`), and the K/V, masks and RoPE tables are in the stack's dtype.
+//!
 //! Reference: Gemma (arXiv:2403.08295); `transformers/models/gemma/modeling_gemma.py` and
 //! `lerobot/policies/pi_gemma.py` (lerobot 0.6.1).
 
-use candle_core::{D, Device, Result, Tensor};
+use candle_core::{D, DType, Device, Result, Tensor};
 use candle_nn::{Linear, Module, VarBuilder, linear, linear_no_bias};
 
 use super::activation::gelu_tanh;
@@ -45,10 +49,12 @@ pub struct LayerKv {
     pub v: Tensor,
 }
 
-/// RMSNorm with Gemma's "(1 + w)" weight, or its adaptive variant.
+/// RMSNorm with Gemma's "(1 + w)" weight, or its adaptive variant. Parameters are F32 and the
+/// norm computes in F32 whatever the stack's dtype (LeRobot keeps `*layernorm*` and `norm`
+/// parameters F32 in its bfloat16 mode, §1.7).
 #[derive(Debug, Clone)]
 enum Norm {
-    /// `alpha = 1 + weight`, folded at load.
+    /// `alpha = 1 + weight`, folded at load in F32.
     Plain { alpha: Tensor, eps: f32 },
     /// `dense(cond) -> (scale, shift, gate)`.
     Adaptive { dense: Linear, ones: Tensor, eps: f32 },
@@ -56,6 +62,7 @@ enum Norm {
 
 impl Norm {
     fn new(cfg: &Config, vb: VarBuilder) -> Result<Self> {
+        let vb = vb.to_dtype(DType::F32);
         let eps = cfg.rms_norm_eps as f32;
         match cfg.adarms_cond_dim {
             None => Ok(Norm::Plain { alpha: (vb.get(cfg.hidden_size, "weight")? + 1.0)?, eps }),
@@ -67,17 +74,20 @@ impl Norm {
         }
     }
 
-    /// Normalised `xs` and, for the adaptive norm, the residual gate `[B, 1, W]`.
+    /// Normalised `xs` and, for the adaptive norm, the residual gate `[B, 1, W]`, both in `xs`'s
+    /// dtype.
     fn forward(&self, xs: &Tensor, cond: Option<&Tensor>) -> Result<(Tensor, Option<Tensor>)> {
+        let dtype = xs.dtype();
+        let xs = xs.to_dtype(DType::F32)?.contiguous()?;
         match self {
-            Norm::Plain { alpha, eps } => Ok((candle_nn::ops::rms_norm(&xs.contiguous()?, alpha, *eps)?, None)),
+            Norm::Plain { alpha, eps } => Ok((candle_nn::ops::rms_norm(&xs, alpha, *eps)?.to_dtype(dtype)?, None)),
             Norm::Adaptive { dense, ones, eps } => {
                 let Some(cond) = cond else { candle_core::bail!("an adaptive RMSNorm needs a conditioning vector") };
-                let modulation = dense.forward(cond)?.unsqueeze(1)?;
+                let modulation = dense.forward(&cond.to_dtype(DType::F32)?)?.unsqueeze(1)?;
                 let chunks = modulation.chunk(3, D::Minus1)?;
-                let normed = candle_nn::ops::rms_norm(&xs.contiguous()?, ones, *eps)?;
+                let normed = candle_nn::ops::rms_norm(&xs, ones, *eps)?;
                 let ys = normed.broadcast_mul(&(&chunks[0] + 1.0)?)?.broadcast_add(&chunks[1])?;
-                Ok((ys, Some(chunks[2].clone())))
+                Ok((ys.to_dtype(dtype)?, Some(chunks[2].to_dtype(dtype)?)))
             }
         }
     }
@@ -218,16 +228,25 @@ pub struct Gemma {
     norm: Option<Norm>,
     rotary: RotaryEmbedding,
     cfg: Config,
+    dtype: DType,
 }
 
 impl Gemma {
     /// Loads the layers and, if `final_norm`, the final norm (a pass whose output is discarded
-    /// does not need it).
+    /// does not need it). The stack computes in `vb`'s dtype.
     pub fn new(cfg: &Config, final_norm: bool, vb: VarBuilder) -> Result<Self> {
+        let dtype = vb.dtype();
         let vb_l = vb.pp("layers");
         let layers = (0..cfg.num_hidden_layers).map(|i| DecoderLayer::new(cfg, vb_l.pp(i))).collect::<Result<_>>()?;
         let norm = if final_norm { Some(Norm::new(cfg, vb.pp("norm"))?) } else { None };
-        Ok(Gemma { layers, norm, rotary: RotaryEmbedding::new(cfg.head_dim, cfg.rope_theta), cfg: cfg.clone() })
+        // LeRobot casts the whole module, `inv_freq` buffer included (spec §1.4).
+        let rotary = RotaryEmbedding::new(cfg.head_dim, cfg.rope_theta).rounded_to(dtype)?;
+        Ok(Gemma { layers, norm, rotary, cfg: cfg.clone(), dtype })
+    }
+
+    /// The dtype the stack computes in.
+    pub fn dtype(&self) -> DType {
+        self.dtype
     }
 
     /// The stack's sizes.
@@ -235,14 +254,15 @@ impl Gemma {
         &self.cfg
     }
 
-    /// Cos/sin tables for `positions` (shared by every layer of one pass).
+    /// Cos/sin tables for `positions` in the stack's dtype (shared by every layer of one pass).
     pub fn rope_tables(&self, positions: &[Vec<i64>], dev: &Device) -> Result<(Tensor, Tensor)> {
-        self.rotary.tables(positions, dev)
+        self.rotary.tables(positions, self.dtype, dev)
     }
 
-    /// Runs every layer over `xs` `[B, L, W]`, attending to `prefix[i]` (if given) followed by the
-    /// pass's own K/V under `mask` `[B, 1, L, P + L]`. Returns the hidden states before the final
-    /// norm and each layer's own K/V.
+    /// Runs every layer over `xs` `[B, L, W]` (cast to the stack's dtype), attending to
+    /// `prefix[i]` (if given) followed by the pass's own K/V under `mask` `[B, 1, L, P + L]`, in
+    /// the stack's dtype. Returns the hidden states before the final norm and each layer's own
+    /// K/V.
     pub fn forward_layers(
         &self,
         xs: &Tensor,
@@ -256,7 +276,7 @@ impl Gemma {
         {
             candle_core::bail!("a K/V prefix of {} layers for a stack of {}", p.len(), self.layers.len());
         }
-        let mut xs = xs.clone();
+        let mut xs = xs.to_dtype(self.dtype)?;
         let mut kvs = Vec::with_capacity(self.layers.len());
         for (i, layer) in self.layers.iter().enumerate() {
             let (ys, kv) = layer.forward(&xs, cond, cos_sin, mask, prefix.map(|p| &p[i]))?;
@@ -269,7 +289,7 @@ impl Gemma {
     /// The K/V of every layer for `xs` `[B, L, W]` under `mask` `[B, 1, L, L]`, and nothing else:
     /// the last layer stops after its K/V projections, since its output is never read.
     pub fn prefill(&self, xs: &Tensor, cos_sin: &(Tensor, Tensor), mask: &Tensor) -> Result<Vec<LayerKv>> {
-        let mut xs = xs.clone();
+        let mut xs = xs.to_dtype(self.dtype)?;
         let mut kvs = Vec::with_capacity(self.layers.len());
         for (i, layer) in self.layers.iter().enumerate() {
             if i + 1 == self.layers.len() {

@@ -1,7 +1,7 @@
 //! Rotary position embeddings (rotate-half layout, as HF Llama/Gemma) from explicit per-token
 //! positions, so that each sequence of a batch can have its own position ids.
 
-use candle_core::{Device, Result, Tensor};
+use candle_core::{DType, Device, Result, Tensor};
 
 /// The inverse frequencies of one head size and base.
 #[derive(Debug, Clone)]
@@ -16,8 +16,21 @@ impl RotaryEmbedding {
         RotaryEmbedding { inv_freq }
     }
 
-    /// Cos/sin tables `[B, L, head_dim / 2]` for `positions[b][l]`.
-    pub fn tables(&self, positions: &[Vec<i64>], dev: &Device) -> Result<(Tensor, Tensor)> {
+    /// The same frequencies rounded to `dtype`, as a reference whose whole module was cast to
+    /// `dtype` holds its `inv_freq` buffer (LeRobot's `.to(bfloat16)`; widened again to F32 for
+    /// the tables). A no-op for F32.
+    pub fn rounded_to(self, dtype: DType) -> Result<Self> {
+        if dtype == DType::F32 {
+            return Ok(self);
+        }
+        let n = self.inv_freq.len();
+        let rounded = Tensor::from_vec(self.inv_freq, n, &Device::Cpu)?.to_dtype(dtype)?.to_dtype(DType::F32)?;
+        Ok(RotaryEmbedding { inv_freq: rounded.to_vec1()? })
+    }
+
+    /// Cos/sin tables `[B, L, head_dim / 2]` for `positions[b][l]`, computed in F32 and cast to
+    /// `dtype` (the activations' dtype, which candle's `rope` requires).
+    pub fn tables(&self, positions: &[Vec<i64>], dtype: DType, dev: &Device) -> Result<(Tensor, Tensor)> {
         let b_sz = positions.len();
         let seq_len = positions.first().map_or(0, Vec::len);
         let half = self.inv_freq.len();
@@ -35,7 +48,8 @@ impl RotaryEmbedding {
                 }
             }
         }
-        Ok((Tensor::from_vec(cos, (b_sz, seq_len, half), dev)?, Tensor::from_vec(sin, (b_sz, seq_len, half), dev)?))
+        let table = |v: Vec<f32>| Tensor::from_vec(v, (b_sz, seq_len, half), dev)?.to_dtype(dtype);
+        Ok((table(cos)?, table(sin)?))
     }
 }
 

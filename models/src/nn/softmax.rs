@@ -3,7 +3,8 @@
 //! candle's CPU softmax calls the scalar libm `expf` per element, which made it a fifth of an
 //! attention block at π0's sequence lengths. This kernel keeps the same math (max-subtracted
 //! exponentials divided by their sum) with a Cody–Waite range reduction and a degree-7
-//! polynomial, accurate to about one F32 ulp. Other devices and dtypes use candle's kernel.
+//! polynomial, accurate to about one F32 ulp. Other devices use candle's kernel. Half-precision
+//! inputs are widened first: the softmax always accumulates in F32, as the references do.
 
 use candle_core::{CpuStorage, CustomOp1, DType, Layout, Result, Shape, Tensor};
 
@@ -91,13 +92,17 @@ impl CustomOp1 for SoftmaxLastDim {
     }
 }
 
-/// Softmax over the last axis (F32 on CPU with the vectorisable kernel, else candle's).
+/// Softmax over the last axis, accumulated in F32 whatever `xs`'s dtype (the result has `xs`'s
+/// dtype): the vectorisable kernel on CPU, candle's elsewhere.
 pub fn softmax_last_dim(xs: &Tensor) -> Result<Tensor> {
-    if xs.device().is_cpu() && xs.dtype() == DType::F32 {
-        xs.contiguous()?.apply_op1_no_bwd(&SoftmaxLastDim)
+    let dtype = xs.dtype();
+    let xs32 = xs.to_dtype(DType::F32)?;
+    let probs = if xs.device().is_cpu() {
+        xs32.contiguous()?.apply_op1_no_bwd(&SoftmaxLastDim)?
     } else {
-        candle_nn::ops::softmax_last_dim(xs)
-    }
+        candle_nn::ops::softmax_last_dim(&xs32)?
+    };
+    probs.to_dtype(dtype)
 }
 
 #[cfg(test)]

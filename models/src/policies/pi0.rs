@@ -109,7 +109,8 @@ pub struct Config {
     /// Extra always-missing cameras.
     #[serde(default)]
     pub empty_cameras: usize,
-    /// Training/runtime precision (`float32` / `bfloat16`); CPU always computes in F32.
+    /// LeRobot's runtime precision (`float32` / `bfloat16`). a4a computes in the dtype it is
+    /// loaded with ([`crate::LoadOptions::dtype`], [`Precision`]), not in this one.
     #[serde(default)]
     pub dtype: Option<String>,
     /// Smallest period of the sinusoidal time embedding.
@@ -286,6 +287,39 @@ fn gemma_config(shapes: &Shapes, vb: &VarBuilder, adarms_cond_dim: Option<usize>
     })
 }
 
+/// Where each part of the network computes, for a requested dtype: LeRobot 0.6.1's
+/// `to_bfloat16_for_selected_params` (§1.7), the one place this decision is made. In a half
+/// dtype the token embedding and both Gemma stacks (projections, attention, MLP, K/V cache) run
+/// in it; SigLIP and its projector, every norm parameter and norm computation, the robot
+/// interfaces (`state_proj`, `action_in/out_proj`, the time MLPs, a stage-one point projector),
+/// the time embedding and the Euler state stay F32, as LeRobot keeps them.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Precision {
+    /// The token embedding and both Gemma stacks.
+    pub gemma: DType,
+    /// SigLIP and the multi-modal projector.
+    pub vision: DType,
+    /// Interfaces, time embedding, flow-matching state.
+    pub heads: DType,
+}
+
+impl Precision {
+    /// The layout for a requested compute dtype (F32, BF16 or F16; F16 follows BF16's layout).
+    pub fn new(dtype: DType) -> Result<Self> {
+        match dtype {
+            DType::F32 | DType::BF16 | DType::F16 => {
+                Ok(Precision { gemma: dtype, vision: DType::F32, heads: DType::F32 })
+            }
+            other => Err(PolicyError::Internal(format!("π0 computes in f32, bf16 or f16, not {}", other.as_str()))),
+        }
+    }
+
+    /// The requested dtype, as GetModel reports it.
+    pub fn name(&self) -> &'static str {
+        self.gemma.as_str()
+    }
+}
+
 /// The interface modules around the shared network: the robot's (stage two) or the point ones
 /// of a stage-one checkpoint. Everything else (SigLIP, both Gemmas, the time MLPs) is shared.
 #[derive(Debug, Clone, PartialEq)]
@@ -374,26 +408,37 @@ pub struct Pi0Model {
     max_action_dim: usize,
     min_period: f64,
     max_period: f64,
+    precision: Precision,
     device: Device,
 }
 
 impl Pi0Model {
-    /// Loads the network from `weights` (any key vintage), sizes from tensor shapes. Fails on a
-    /// missing or mis-shaped tensor and on tensors the network does not know.
+    /// Loads the network in F32 from `weights` (any key vintage), sizes from tensor shapes.
+    /// Fails on a missing or mis-shaped tensor and on tensors the network does not know.
     pub fn load(cfg: &Config, weights: &Arc<Weights>, device: &Device) -> Result<Self> {
-        Self::load_with(cfg, &Interfaces::native(cfg), weights, device)
+        Self::load_with(cfg, &Interfaces::native(cfg), weights, device, DType::F32)
     }
 
-    /// [`Pi0Model::load`] with the given interface modules (stage one: [`Interfaces::points`]).
-    pub fn load_with(cfg: &Config, interfaces: &Interfaces, weights: &Arc<Weights>, device: &Device) -> Result<Self> {
+    /// [`Pi0Model::load`] with the given interface modules (stage one: [`Interfaces::points`])
+    /// and compute dtype (laid out by [`Precision::new`]). Weights stored in the dtype a part
+    /// computes in are kept as stored; others are converted tensor by tensor.
+    pub fn load_with(
+        cfg: &Config,
+        interfaces: &Interfaces,
+        weights: &Arc<Weights>,
+        device: &Device,
+        dtype: DType,
+    ) -> Result<Self> {
+        let precision = Precision::new(dtype)?;
         let variant = cfg.variant().ok_or_else(|| {
             PolicyError::Internal(format!("config type {:?} is neither pi0 nor pi05", cfg.policy_type))
         })?;
         let map = Arc::new(KeyMap { keys: weights.keys().into_iter().collect(), variant });
         let shapes = Shapes { weights, map: &map };
         let rename = map.clone();
-        let vb = weights.var_builder(DType::F32, device).rename_f(move |name| rename.resolve(name));
-        let model = Self::new(cfg, interfaces, variant, &shapes, vb, device).map_err(|e| named(weights, e))?;
+        let vb = weights.var_builder(precision.heads, device).rename_f(move |name| rename.resolve(name));
+        let model =
+            Self::new(cfg, interfaces, variant, precision, &shapes, vb, device).map_err(|e| named(weights, e))?;
         let consumed = weights.consumed();
         let unexpected: Vec<String> =
             weights.keys().into_iter().filter(|k| !consumed.contains(k) && !map.ignorable(k)).collect();
@@ -410,6 +455,7 @@ impl Pi0Model {
         cfg: &Config,
         interfaces: &Interfaces,
         variant: Variant,
+        precision: Precision,
         shapes: &Shapes,
         vb: VarBuilder,
         device: &Device,
@@ -417,7 +463,7 @@ impl Pi0Model {
         let vb_m = vb.pp("model");
         let vb_pwe = vb_m.pp("paligemma_with_expert");
         let vb_pali = vb_pwe.pp("paligemma").pp("model");
-        let vb_vision = vb_pali.pp("vision_tower").pp("vision_model");
+        let vb_vision = vb_pali.pp("vision_tower").pp("vision_model").to_dtype(precision.vision);
         let vb_patch = vb_vision.pp("embeddings").pp("patch_embedding");
         let vision_layers = vb_vision.pp("encoder").pp("layers");
         let vision_hidden = shapes.dim(&vb_patch, "weight", 0)?;
@@ -442,8 +488,8 @@ impl Pi0Model {
         };
         let vision = VisionTransformer::new(&vision_cfg, vb_vision)?;
 
-        let vb_lang = vb_pali.pp("language_model");
-        let vb_expert = vb_pwe.pp("gemma_expert").pp("model");
+        let vb_lang = vb_pali.pp("language_model").to_dtype(precision.gemma);
+        let vb_expert = vb_pwe.pp("gemma_expert").pp("model").to_dtype(precision.gemma);
         let vlm_cfg = gemma_config(shapes, &vb_lang, None)?;
         let action_in = vb_m.pp(interfaces.in_proj);
         let expert_width = shapes.dim(&action_in, "weight", 0)?;
@@ -466,7 +512,11 @@ impl Pi0Model {
         let vb_embed = vb_lang.pp("embed_tokens");
         let vocab = shapes.dim(&vb_embed, "weight", 0)?;
         let embed_tokens = vb_embed.get((vocab, vlm_width), "weight")?;
-        let projector = linear(vision_hidden, vlm_width, vb_pali.pp("multi_modal_projector").pp("linear"))?;
+        let projector = linear(
+            vision_hidden,
+            vlm_width,
+            vb_pali.pp("multi_modal_projector").pp("linear").to_dtype(precision.vision),
+        )?;
         let vlm = Gemma::new(&vlm_cfg, false, vb_lang)?;
         let expert = Gemma::new(&expert_cfg, true, vb_expert)?;
 
@@ -499,8 +549,9 @@ impl Pi0Model {
             vision,
             projector,
             embed_tokens,
-            // `GemmaTextScaledWordEmbedding`: ×sqrt(width) on language tokens only (§1.4).
-            embed_scale: (vlm_width as f64).sqrt(),
+            // `GemmaTextScaledWordEmbedding`: ×sqrt(width) on language tokens only, the factor
+            // held in the embedding's dtype (45.25 in BF16, §1.4).
+            embed_scale: round_to((vlm_width as f64).sqrt(), precision.gemma),
             vlm,
             expert,
             action_in_proj,
@@ -513,8 +564,14 @@ impl Pi0Model {
             max_action_dim: ma,
             min_period: cfg.min_period,
             max_period: cfg.max_period,
+            precision,
             device: device.clone(),
         })
+    }
+
+    /// Where each part computes.
+    pub fn precision(&self) -> Precision {
+        self.precision
     }
 
     /// The variant.
@@ -542,16 +599,16 @@ impl Pi0Model {
         self.embed_tokens.dims().first().copied().unwrap_or(0)
     }
 
-    /// Prefix embeddings `[B, n_images * patches + L, width]`: projected SigLIP tokens of each
-    /// image `[B, 3, S, S]` (in [-1, 1]) in order, then the scaled token embeddings of `tokens`
-    /// `[B, L]` (u32). Public for parity tests (lerobot's `embed_prefix`).
+    /// Prefix embeddings `[B, n_images * patches + L, width]` in the Gemma dtype: projected SigLIP
+    /// tokens of each image `[B, 3, S, S]` (in [-1, 1]) in order, then the scaled token
+    /// embeddings of `tokens` `[B, L]` (u32). Public for parity tests (lerobot's `embed_prefix`).
     pub fn embed_prefix(&self, images: &[Tensor], tokens: &Tensor) -> Result<Tensor> {
         let (b_sz, seq_len) = tokens.dims2()?;
         let mut parts = Vec::with_capacity(images.len() + 1);
         if !images.is_empty() {
             // One SigLIP call over all cameras: larger matmuls, same per-image result.
-            let all = Tensor::cat(images, 0)?;
-            let feats = self.projector.forward(&self.vision.forward(&all)?)?;
+            let all = Tensor::cat(images, 0)?.to_dtype(self.precision.vision)?;
+            let feats = self.projector.forward(&self.vision.forward(&all)?)?.to_dtype(self.precision.gemma)?;
             for i in 0..images.len() {
                 parts.push(feats.narrow(0, i * b_sz, b_sz)?);
             }
@@ -561,10 +618,12 @@ impl Pi0Model {
         Ok(Tensor::cat(&parts, 1)?)
     }
 
-    /// π0.5 stage one: the point-state token `[B, 1, width]` appended to the prefix (not scaled).
+    /// π0.5 stage one: the point-state token `[B, 1, width]` appended to the prefix (not scaled),
+    /// projected in F32 like the other interfaces and returned in the Gemma dtype.
     pub fn embed_point_token(&self, point_state: &Tensor) -> Result<Tensor> {
         let proj = self.point_proj.as_ref().ok_or_else(|| PolicyError::Internal("no point-state projector".into()))?;
-        Ok(proj.forward(point_state)?.unsqueeze(1)?)
+        let ys = proj.forward(&point_state.to_dtype(self.precision.heads)?)?;
+        Ok(ys.unsqueeze(1)?.to_dtype(self.precision.gemma)?)
     }
 
     /// Runs the prefix through the PaliGemma LM once and keeps each layer's K/V; `pad[b]` marks
@@ -573,7 +632,7 @@ impl Pi0Model {
         let dev = &self.device;
         let ar = vec![false; pad.first().map_or(0, Vec::len)];
         let allowed: Vec<Vec<Vec<bool>>> = pad.iter().map(|p| block_mask(p, &ar)).collect();
-        let mask = additive_mask(&allowed, dev)?;
+        let mask = additive_mask(&allowed, self.vlm.dtype(), dev)?;
         let positions: Vec<Vec<i64>> = pad.iter().map(|p| cumsum_positions(p, 0)).collect();
         let rope = self.vlm.rope_tables(&positions, dev)?;
         let layers = self.vlm.prefill(prefix_embs, &rope, &mask)?;
@@ -585,7 +644,7 @@ impl Pi0Model {
             .iter()
             .map(|p| suffix_block.iter().map(|row| p.iter().copied().chain(row.iter().copied()).collect()).collect())
             .collect();
-        let suffix_mask = additive_mask(&allowed, dev)?;
+        let suffix_mask = additive_mask(&allowed, self.expert.dtype(), dev)?;
         let positions: Vec<Vec<i64>> = pad
             .iter()
             .map(|p| {
@@ -613,17 +672,33 @@ impl Pi0Model {
     /// (lerobot's `denoise_step`); `state` `[B, max_state_dim]` is π0's normalised padded state.
     /// Public for parity tests.
     pub fn velocity(&self, cache: &PrefixCache, x_t: &Tensor, t: f32, state: Option<&Tensor>) -> Result<Tensor> {
+        let time = self.time_embeddings(&[t])?;
+        self.velocity_at(cache, x_t, &time, state)
+    }
+
+    /// Sinusoidal embeddings `[n, width]` (F32) of the flow times `ts`, built on the host and
+    /// uploaded in one copy.
+    fn time_embeddings(&self, ts: &[f32]) -> Result<Tensor> {
+        let width = self.expert.config().hidden_size;
+        let table: Vec<f32> = ts
+            .iter()
+            .flat_map(|&t| sinusoidal_time_embedding(t, width, self.min_period, self.max_period))
+            .collect();
+        Ok(Tensor::from_vec(table, (ts.len(), width), &self.device)?.to_dtype(self.precision.heads)?)
+    }
+
+    /// [`Pi0Model::velocity`] with the time embedding `[1, width]` of `t` already on the device.
+    fn velocity_at(&self, cache: &PrefixCache, x_t: &Tensor, time: &Tensor, state: Option<&Tensor>) -> Result<Tensor> {
         let (b_sz, _, _) = x_t.dims3()?;
         let width = self.expert.config().hidden_size;
-        let time = sinusoidal_time_embedding(t, width, self.min_period, self.max_period);
-        let time = Tensor::from_vec(time, (1, width), &self.device)?.broadcast_as((b_sz, width))?.contiguous()?;
-        let actions = self.action_in_proj.forward(x_t)?;
+        let time = time.broadcast_as((b_sz, width))?.contiguous()?;
+        let actions = self.action_in_proj.forward(&x_t.to_dtype(self.precision.heads)?)?;
         let (suffix, cond) = match (&self.state_head, &self.time_mlp) {
             (Some(h), _) => {
                 let Some(state) = state else {
                     return Err(PolicyError::Internal("π0 needs the state for its suffix".into()));
                 };
-                let s = h.state_proj.forward(state)?.unsqueeze(1)?;
+                let s = h.state_proj.forward(&state.to_dtype(self.precision.heads)?)?.unsqueeze(1)?;
                 let time = time.unsqueeze(1)?.broadcast_as(actions.shape())?;
                 let at = Tensor::cat(&[&actions, &time], 2)?;
                 let at = h.action_time_mlp_out.forward(&candle_nn::ops::silu(&h.action_time_mlp_in.forward(&at)?)?)?;
@@ -635,6 +710,7 @@ impl Pi0Model {
             }
             (None, None) => return Err(PolicyError::Internal("network without a time head".into())),
         };
+        // The expert casts the suffix to its dtype; its output returns to F32 for the head (§1.7).
         let (hidden, _) = self.expert.forward_layers(
             &suffix,
             cond.as_ref(),
@@ -642,13 +718,14 @@ impl Pi0Model {
             &cache.suffix_mask,
             Some(&cache.layers),
         )?;
-        let hidden = self.expert.final_norm(&hidden, cond.as_ref())?;
+        let hidden = self.expert.final_norm(&hidden, cond.as_ref())?.to_dtype(self.precision.heads)?;
         let seq_len = hidden.dim(1)?;
         let hidden = hidden.narrow(1, seq_len - self.chunk_size, self.chunk_size)?;
         Ok(self.action_out_proj.forward(&hidden)?)
     }
 
-    /// The Euler loop of §3.1 from `noise` (t = 1) to actions (t = 0), `[B, chunk, max_action_dim]`.
+    /// The Euler loop of §3.1 from `noise` (t = 1) to actions (t = 0), `[B, chunk, max_action_dim]`
+    /// in F32 (the state `x_t` stays F32 in every precision).
     pub fn sample(
         &self,
         cache: &PrefixCache,
@@ -657,11 +734,13 @@ impl Pi0Model {
         num_steps: usize,
     ) -> Result<Tensor> {
         let dt = -1.0 / num_steps as f64;
-        let mut x_t = noise.clone();
+        // The reference rounds t to F32 before the embedding widens it again.
+        let ts: Vec<f32> = (0..num_steps).map(|step| (1.0 + step as f64 * dt) as f32).collect();
+        // All steps' embeddings in one upload: no host-to-device copy inside the loop.
+        let times = self.time_embeddings(&ts)?;
+        let mut x_t = noise.to_dtype(self.precision.heads)?;
         for step in 0..num_steps {
-            // The reference rounds t to F32 before the embedding widens it again.
-            let t = (1.0 + step as f64 * dt) as f32;
-            let v = self.velocity(cache, &x_t, t, state)?;
+            let v = self.velocity_at(cache, &x_t, &times.narrow(0, step, 1)?, state)?;
             x_t = (x_t + (v * dt)?)?;
         }
         Ok(x_t)
@@ -714,6 +793,15 @@ fn cumsum_positions(pad: &[bool], offset: i64) -> Vec<i64> {
             c - 1 + offset
         })
         .collect()
+}
+
+/// `x` rounded to `dtype` (a scalar held as a buffer of that dtype).
+fn round_to(x: f64, dtype: DType) -> f64 {
+    match dtype {
+        DType::BF16 => half::bf16::from_f64(x).to_f64(),
+        DType::F16 => half::f16::from_f64(x).to_f64(),
+        _ => x,
+    }
 }
 
 /// `torch.linspace(0, 1, n, dtype=float64)`, which fills the second half from the end.
@@ -833,6 +921,15 @@ impl Pi0Policy {
     /// Loads a LeRobot π0 / π0.5 directory. `tokenizer` overrides `dir/tokenizer.json`; without
     /// either, only pre-tokenised instructions are accepted.
     pub fn load(dir: &Path, tokenizer: Option<&Path>, device: &Device) -> Result<Self> {
+        let opts =
+            crate::LoadOptions { device: device.clone(), tokenizer: tokenizer.map(Path::to_path_buf), ..Default::default() };
+        Self::load_with(dir, &opts)
+    }
+
+    /// [`Pi0Policy::load`] with every option: device, tokenizer override and compute dtype
+    /// (see [`Precision`]).
+    pub fn load_with(dir: &Path, opts: &crate::LoadOptions) -> Result<Self> {
+        let (tokenizer, device) = (opts.tokenizer.as_deref(), &opts.device);
         let config_path = dir.join("config.json");
         let config: Config = read_json(&config_path)?;
         let variant = config.variant().ok_or_else(|| {
@@ -847,7 +944,7 @@ impl Pi0Policy {
             None => Interfaces::native(&config),
         };
         let weights = Weights::open(&safetensors_files(dir, "model")?)?;
-        let model = Pi0Model::load_with(&config, &interfaces, &weights, device)?;
+        let model = Pi0Model::load_with(&config, &interfaces, &weights, device, opts.dtype)?;
 
         let (normalizer, max_length_step) = match read_pipeline(dir, PREPROCESSOR_FILE, "relative_actions_processor")? {
             Some(pre) => {
@@ -951,7 +1048,7 @@ impl Pi0Policy {
                 normalized: true,
                 unnorm_keys: Vec::new(),
                 default_unnorm_key: None,
-                dtype: "f32".into(),
+                dtype: model.precision().name().into(),
             },
             None => PolicySpec {
                 family,
@@ -969,7 +1066,7 @@ impl Pi0Policy {
                 normalized: normalizer.covers(STATE_KEY) || unnormalizer.covers(ACTION_KEY),
                 unnorm_keys: Vec::new(),
                 default_unnorm_key: None,
-                dtype: "f32".into(),
+                dtype: model.precision().name().into(),
             },
         };
         Ok(Pi0Policy {
@@ -1222,7 +1319,7 @@ impl Policy for Pi0Policy {
         let inputs = self.batch_inputs(batch)?;
         let actions = self.run(&inputs)?;
         if let Some(block) = &self.a4a {
-            let residuals = actions.flatten_from(1)?.to_vec2::<f32>()?;
+            let residuals = actions.flatten_from(1)?.to_dtype(DType::F32)?.to_vec2::<f32>()?;
             return batch
                 .iter()
                 .zip(&residuals)
@@ -1237,7 +1334,7 @@ impl Policy for Pi0Policy {
         }
         let dim = self.spec.action_dim;
         let chunk = self.config.chunk_size;
-        let actions = actions.narrow(2, 0, dim)?.contiguous()?.to_vec3::<f32>()?;
+        let actions = actions.narrow(2, 0, dim)?.to_dtype(DType::F32)?.contiguous()?.to_vec3::<f32>()?;
         let mut outputs = Vec::with_capacity(batch.len());
         for (item, rows) in actions.into_iter().enumerate() {
             let mut values: Vec<f32> = rows.into_iter().flatten().collect();

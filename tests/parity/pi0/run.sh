@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # Regenerates fixtures/pi0/ (tiny π0 / π0.5 checkpoints, parity cases) with the real lerobot 0.6.1
-# code on CPU in F32. The virtualenv lives outside the tree and is reused across runs.
+# code on CPU in F32, then the same cases with lerobot in bfloat16 (cases/*.bf16.expected.*).
+# The virtualenv lives outside the tree and is reused across runs.
 #   bash tests/parity/pi0/run.sh            # writes fixtures/pi0/
 #   bash tests/parity/pi0/run.sh OUT_DIR    # writes elsewhere (e.g. to diff against the committed set)
 set -euo pipefail
@@ -16,3 +17,4 @@ if ! "$venv/bin/python" -c 'import lerobot, sys; sys.exit(lerobot.__version__ !=
   "$venv/bin/pip" install --quiet -r "$here/requirements.txt"
 fi
 "$venv/bin/python" "$here/make_fixtures.py" "$out"
+"$venv/bin/python" "$here/make_bf16_cases.py" "$out"
