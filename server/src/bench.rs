@@ -6,10 +6,9 @@ use std::time::Instant;
 
 use a4a_models::batch_io::{self, BatchOptions};
 use a4a_models::{LoadOptions, Prepared};
+use a4a_server::config::{parse_device, parse_dtype};
 use anyhow::Context;
 use clap::Args;
-
-use crate::config::{parse_device, parse_dtype};
 
 /// Arguments of `a4a-server bench`.
 #[derive(Args, Debug)]
@@ -42,8 +41,7 @@ pub fn run(args: BenchArgs) -> anyhow::Result<()> {
     let device = parse_device(&args.device)?;
     let opts = LoadOptions { device: device.clone(), dtype: parse_dtype(&args.dtype)?, ..Default::default() };
     let t0 = Instant::now();
-    let policy =
-        a4a_models::load(&args.model, &opts).with_context(|| format!("loading {}", args.model.display()))?;
+    let policy = a4a_models::load(&args.model, &opts).with_context(|| format!("loading {}", args.model.display()))?;
     let load_s = t0.elapsed().as_secs_f64();
     let load_peak_rss = a4a_models::peak_rss_bytes();
     let opts = BatchOptions { seed: Some(0), num_steps: args.num_steps, ..Default::default() };

@@ -199,8 +199,7 @@ pub fn parse_device(s: &str) -> Result<Device, ConfigError> {
 
 /// Parses `f32` / `bf16` / `f16` (LeRobot's `float32` / `bfloat16` / `float16` too).
 pub fn parse_dtype(s: &str) -> Result<DType, ConfigError> {
-    a4a_models::parse_dtype(s)
-        .ok_or_else(|| ConfigError::Invalid(format!("dtype {s:?}: expected f32, bf16 or f16")))
+    a4a_models::parse_dtype(s).ok_or_else(|| ConfigError::Invalid(format!("dtype {s:?}: expected f32, bf16 or f16")))
 }
 
 /// Where a model comes from.

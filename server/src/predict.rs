@@ -7,10 +7,9 @@ use std::time::Instant;
 
 use a4a_models::LoadOptions;
 use a4a_models::batch_io::{self, BatchOptions};
+use a4a_server::config::{parse_device, parse_dtype};
 use anyhow::Context;
 use clap::Args;
-
-use crate::config::{parse_device, parse_dtype};
 
 /// Arguments of `a4a-server predict`.
 #[derive(Args, Debug)]

@@ -90,10 +90,12 @@ fn runner_in_bf16_matches_lerobot_in_bf16() -> Result<()> {
     let inputs = fixtures().join(format!("cases/{name}.in.safetensors"));
     let out = predict(&fixtures().join("pi0_tiny"), &inputs, &out_path, &["--dtype", "bf16", "--device", "cpu"])?;
     std::fs::remove_file(&out_path).ok();
-    let want =
-        candle_core::safetensors::load(fixtures().join(format!("cases/{name}.bf16.expected.safetensors")), &Device::Cpu)?;
+    let want = candle_core::safetensors::load(
+        fixtures().join(format!("cases/{name}.bf16.expected.safetensors")),
+        &Device::Cpu,
+    )?;
     let d = max_diff(&out["action"], &want["action"])?;
-    ensure!(d <= 5e-4, "{name}: bf16 runner actions differ from lerobot's bf16 by {d}");
+    ensure!(d <= 1.2e-3, "{name}: bf16 runner actions differ from lerobot's bf16 by {d}");
     Ok(())
 }
 

@@ -680,10 +680,8 @@ impl Pi0Model {
     /// uploaded in one copy.
     fn time_embeddings(&self, ts: &[f32]) -> Result<Tensor> {
         let width = self.expert.config().hidden_size;
-        let table: Vec<f32> = ts
-            .iter()
-            .flat_map(|&t| sinusoidal_time_embedding(t, width, self.min_period, self.max_period))
-            .collect();
+        let table: Vec<f32> =
+            ts.iter().flat_map(|&t| sinusoidal_time_embedding(t, width, self.min_period, self.max_period)).collect();
         Ok(Tensor::from_vec(table, (ts.len(), width), &self.device)?.to_dtype(self.precision.heads)?)
     }
 
@@ -921,8 +919,11 @@ impl Pi0Policy {
     /// Loads a LeRobot π0 / π0.5 directory. `tokenizer` overrides `dir/tokenizer.json`; without
     /// either, only pre-tokenised instructions are accepted.
     pub fn load(dir: &Path, tokenizer: Option<&Path>, device: &Device) -> Result<Self> {
-        let opts =
-            crate::LoadOptions { device: device.clone(), tokenizer: tokenizer.map(Path::to_path_buf), ..Default::default() };
+        let opts = crate::LoadOptions {
+            device: device.clone(),
+            tokenizer: tokenizer.map(Path::to_path_buf),
+            ..Default::default()
+        };
         Self::load_with(dir, &opts)
     }
 
