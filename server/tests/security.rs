@@ -390,6 +390,7 @@ async fn get_model_names_the_checkpoint_directory_not_its_path() {
         batching: limits(1, 0, 4),
         tokenizer: None,
         unnorm_key: None,
+        dtype: "f32".into(),
     }];
     let models = a4a_server::config::load(&plan, None).expect("pi0_tiny loads");
     let options = ServerOptions { addr: "127.0.0.1:0".parse().unwrap(), ..Default::default() };
