@@ -4,13 +4,24 @@ use std::collections::{BTreeSet, HashMap};
 use std::path::{Path, PathBuf};
 use std::sync::{Arc, Mutex};
 
-use candle_core::safetensors::MmapedSafetensors;
 use candle_core::{DType, Device, Shape, Tensor};
 use candle_nn::var_builder::SimpleBackend;
 use candle_nn::{Init, VarBuilder};
 use serde::de::DeserializeOwned;
 
 use crate::error::{PolicyError, Result};
+
+/// Resident and peak resident memory of this process (`VmRSS`, `VmHWM` of `/proc/self/status`),
+/// in bytes; `None` where that file does not exist.
+pub fn memory_usage() -> Option<(u64, u64)> {
+    let status = std::fs::read_to_string("/proc/self/status").ok()?;
+    let field = |name: &str| -> Option<u64> {
+        let line = status.lines().find(|l| l.starts_with(name))?;
+        let kb: u64 = line[name.len()..].trim().trim_end_matches("kB").trim().parse().ok()?;
+        Some(kb * 1024)
+    };
+    Some((field("VmRSS:")?, field("VmHWM:")?))
+}
 
 /// Reads and parses a JSON file; errors name the file.
 pub fn read_json<T: DeserializeOwned>(path: &Path) -> Result<T> {
@@ -59,6 +70,11 @@ pub fn safetensors_files(dir: &Path, stem: &str) -> Result<Vec<PathBuf>> {
 /// Sources: memory-mapped safetensors (single or sharded), tensors already in memory (from a
 /// pickle or msgpack reader), or shapes alone, which hands out zero-stride tensors so that the
 /// loader of a real-size config can be checked against its key list without any weights.
+///
+/// A mapped tensor is copied out in its stored dtype and converted only when the model asks for
+/// another one, so a BF16 checkpoint served in BF16 is never widened. Once copied, its pages are
+/// released from the mapping, so that the file's pages do not count twice in the resident set
+/// while a checkpoint larger than half the memory loads.
 pub struct Weights {
     origin: PathBuf,
     source: Source,
@@ -66,28 +82,110 @@ pub struct Weights {
 }
 
 enum Source {
-    Files { files: Vec<(PathBuf, MmapedSafetensors)>, index: HashMap<String, usize> },
+    Files { shards: Vec<Shard>, index: HashMap<String, usize> },
     Tensors(HashMap<String, Tensor>),
     ShapeOnly(HashMap<String, Vec<usize>>),
+}
+
+/// One mapped safetensors file and the byte range, dtype and shape of each of its tensors.
+struct Shard {
+    path: PathBuf,
+    mmap: memmap2::Mmap,
+    tensors: HashMap<String, Entry>,
+}
+
+struct Entry {
+    dtype: DType,
+    shape: Vec<usize>,
+    /// Absolute byte range in the file.
+    start: usize,
+    end: usize,
+}
+
+/// The 8-byte little-endian header length in front of a safetensors JSON header.
+const SAFETENSORS_LEN_BYTES: usize = 8;
+/// Page size the released ranges are rounded to (x86-64, and arm64 with 4 KiB pages; with larger
+/// pages `madvise` refuses the unaligned range and the pages merely stay resident).
+const RELEASE_PAGE_BYTES: usize = 4096;
+
+impl Shard {
+    fn open(path: &Path) -> Result<Self> {
+        let file = std::fs::File::open(path).map_err(|e| PolicyError::checkpoint(path, e.to_string()))?;
+        // SAFETY: the file is mapped read-only; like every mmap user we rely on nobody
+        // truncating a checkpoint while it is being served.
+        let mmap = unsafe { memmap2::MmapOptions::new().map(&file) }
+            .map_err(|e| PolicyError::checkpoint(path, format!("cannot map: {e}")))?;
+        let bad = |e: String| PolicyError::checkpoint(path, format!("not a readable safetensors file: {e}"));
+        // Validates every offset against the file size (`MetadataIncompleteBuffer` otherwise).
+        let (header_len, metadata) = safetensors::SafeTensors::read_metadata(&mmap).map_err(|e| bad(e.to_string()))?;
+        let data_start = SAFETENSORS_LEN_BYTES + header_len;
+        let mut tensors = HashMap::new();
+        for (name, info) in metadata.tensors() {
+            let dtype = DType::try_from(info.dtype).map_err(|e| bad(format!("{name}: {e}")))?;
+            let (a, b) = info.data_offsets;
+            tensors
+                .insert(name, Entry { dtype, shape: info.shape.clone(), start: data_start + a, end: data_start + b });
+        }
+        Ok(Shard { path: path.to_path_buf(), mmap, tensors })
+    }
+
+    fn load(&self, key: &str, e: &Entry, dev: &Device) -> candle_core::Result<Tensor> {
+        let bytes = self.mmap.get(e.start..e.end).ok_or_else(|| {
+            candle_core::Error::Msg(format!("{}: {key}: byte range outside the file", self.path.display()))
+        })?;
+        let t = Tensor::from_raw_buffer(bytes, e.dtype, &e.shape, dev)
+            .map_err(|err| candle_core::Error::Msg(format!("{}: {key}: {err}", self.path.display())))?;
+        self.release(e.start, e.end);
+        Ok(t)
+    }
+
+    /// Drops the mapping's resident pages over `start..end` (rounded out to whole pages); a later
+    /// read of a neighbouring tensor sharing an edge page faults it back in from the page cache.
+    fn release(&self, start: usize, end: usize) {
+        let page = RELEASE_PAGE_BYTES;
+        let from = start - start % page;
+        let to = end.div_ceil(page).saturating_mul(page).min(self.mmap.len());
+        if to > from {
+            // SAFETY: the mapping is a read-only shared file mapping and no reference into this
+            // range is alive (the tensor was copied out above): MADV_DONTNEED only discards page
+            // table entries, and the next access reads the same bytes from the file again.
+            let released =
+                unsafe { self.mmap.unchecked_advise_range(memmap2::UncheckedAdvice::DontNeed, from, to - from) };
+            if let Err(e) = released {
+                tracing::debug!(file = %self.path.display(), error = %e, "madvise(DONTNEED) failed; pages stay resident");
+            }
+        }
+    }
 }
 
 impl Weights {
     /// Memory-maps safetensors files (all shards of one checkpoint).
     pub fn open(files: &[PathBuf]) -> Result<Arc<Self>> {
-        let mut opened = Vec::with_capacity(files.len());
+        let mut shards = Vec::with_capacity(files.len());
         let mut index = HashMap::new();
         for (i, path) in files.iter().enumerate() {
-            // SAFETY: the file is mapped read-only; like every mmap user we rely on nobody
-            // truncating a checkpoint while it is being served.
-            let st = unsafe { MmapedSafetensors::new(path) }
-                .map_err(|e| PolicyError::checkpoint(path, format!("not a readable safetensors file: {e}")))?;
-            for (name, _) in st.tensors() {
-                index.insert(name, i);
+            let shard = Shard::open(path)?;
+            for name in shard.tensors.keys() {
+                if let Some(j) = index.insert(name.clone(), i) {
+                    return Err(PolicyError::checkpoint(
+                        path,
+                        format!("tensor `{name}` is also in {}", files[j].display()),
+                    ));
+                }
             }
-            opened.push((path.clone(), st));
+            shards.push(shard);
         }
         let origin = files.first().cloned().unwrap_or_default();
-        Ok(Arc::new(Weights { origin, source: Source::Files { files: opened, index }, consumed: Default::default() }))
+        Ok(Arc::new(Weights { origin, source: Source::Files { shards, index }, consumed: Default::default() }))
+    }
+
+    /// The stored dtype of `key` (`None` for shape-only weights or a missing key).
+    pub fn stored_dtype(&self, key: &str) -> Option<DType> {
+        match &self.source {
+            Source::Files { shards, index } => shards[*index.get(key)?].tensors.get(key).map(|e| e.dtype),
+            Source::Tensors(t) => t.get(key).map(Tensor::dtype),
+            Source::ShapeOnly(_) => None,
+        }
     }
 
     /// Tensors already in memory; `origin` names them in errors.
@@ -120,10 +218,7 @@ impl Weights {
     /// The stored shape of `key`.
     pub fn shape(&self, key: &str) -> Option<Vec<usize>> {
         match &self.source {
-            Source::Files { files, index } => {
-                let (_, st) = &files[*index.get(key)?];
-                st.get(key).ok().map(|v| v.shape().to_vec())
-            }
+            Source::Files { shards, index } => shards[*index.get(key)?].tensors.get(key).map(|e| e.shape.clone()),
             Source::Tensors(t) => t.get(key).map(|t| t.dims().to_vec()),
             Source::ShapeOnly(s) => s.get(key).cloned(),
         }
@@ -143,13 +238,14 @@ impl Weights {
         self.consumed.lock().map(|c| c.clone()).unwrap_or_default()
     }
 
-    /// Loads `key` as stored (any dtype is converted to `dtype`), without a shape check.
+    /// Loads `key` in `dtype`, without a shape check; a tensor is converted only when it is
+    /// stored in another dtype.
     pub fn load(&self, key: &str, dtype: DType, dev: &Device) -> candle_core::Result<Tensor> {
         let t = match &self.source {
-            Source::Files { files, index } => {
-                let Some(&i) = index.get(key) else { return Err(self.missing(key)) };
-                let (path, st) = &files[i];
-                st.load(key, dev).map_err(|e| candle_core::Error::Msg(format!("{}: {key}: {e}", path.display())))?
+            Source::Files { shards, index } => {
+                let shard = index.get(key).map(|&i| &shards[i]).ok_or_else(|| self.missing(key))?;
+                let entry = shard.tensors.get(key).ok_or_else(|| self.missing(key))?;
+                shard.load(key, entry, dev)?
             }
             Source::Tensors(t) => t.get(key).ok_or_else(|| self.missing(key))?.to_device(dev)?,
             Source::ShapeOnly(s) => {
@@ -170,8 +266,8 @@ impl Weights {
 
     fn file_of(&self, key: &str) -> PathBuf {
         match &self.source {
-            Source::Files { files, index } => {
-                index.get(key).map(|&i| files[i].0.clone()).unwrap_or(self.origin.clone())
+            Source::Files { shards, index } => {
+                index.get(key).map(|&i| shards[i].path.clone()).unwrap_or(self.origin.clone())
             }
             _ => self.origin.clone(),
         }
@@ -232,6 +328,38 @@ mod tests {
         assert!(err.contains("missing tensor `b.bias`"), "{err}");
         assert_eq!(vb.get((2, 3), "a.weight").unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap(), 15.0);
         assert_eq!(w.consumed(), BTreeSet::from(["a.weight".to_string()]));
+        std::fs::remove_dir_all(&dir).ok();
+    }
+
+    #[test]
+    fn bf16_is_kept_and_converted_only_when_asked() {
+        let dir = std::env::temp_dir().join(format!("a4a-weights-bf16-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let t = Tensor::new(&[1.5f32, -2.25, 3.0e-3], &Device::Cpu).unwrap().to_dtype(DType::BF16).unwrap();
+        let path = dir.join("model.safetensors");
+        candle_core::safetensors::save(&HashMap::from([("w".to_string(), t.clone())]), &path).unwrap();
+        let w = Weights::open(std::slice::from_ref(&path)).unwrap();
+        assert_eq!(w.stored_dtype("w"), Some(DType::BF16));
+        let kept = w.var_builder(DType::BF16, &Device::Cpu).get(3, "w").unwrap();
+        assert_eq!(kept.dtype(), DType::BF16);
+        let widened = w.load("w", DType::F32, &Device::Cpu).unwrap();
+        assert_eq!(widened.dtype(), DType::F32);
+        assert_eq!(widened.to_vec1::<f32>().unwrap(), t.to_dtype(DType::F32).unwrap().to_vec1::<f32>().unwrap());
+        assert_eq!(kept.to_dtype(DType::F32).unwrap().to_vec1::<f32>().unwrap(), widened.to_vec1::<f32>().unwrap());
+        std::fs::remove_dir_all(&dir).ok();
+    }
+
+    #[test]
+    fn a_key_in_two_shards_is_refused() {
+        let dir = std::env::temp_dir().join(format!("a4a-weights-dup-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let t = Tensor::zeros(2, DType::BF16, &Device::Cpu).unwrap();
+        let paths: Vec<PathBuf> = (1..=2).map(|i| dir.join(format!("model-0000{i}-of-00002.safetensors"))).collect();
+        for p in &paths {
+            candle_core::safetensors::save(&HashMap::from([("w".to_string(), t.clone())]), p).unwrap();
+        }
+        let err = Weights::open(&paths).err().expect("duplicate key accepted").to_string();
+        assert!(err.contains("model-00002-of-00002") && err.contains("`w`") && err.contains("model-00001"), "{err}");
         std::fs::remove_dir_all(&dir).ok();
     }
 
