@@ -340,8 +340,12 @@ pub fn load(plan: &[PlannedModel], embedded: Option<&embedded::Materialized>) ->
         let load_err =
             |error| ConfigError::Load { name: m.name.clone(), source_path: source.clone(), error: Box::new(error) };
         let device = parse_device(&m.device)?;
-        let opts =
-            LoadOptions { device: device.clone(), tokenizer: m.tokenizer.clone(), unnorm_key: m.unnorm_key.clone() };
+        let opts = LoadOptions {
+            device: device.clone(),
+            tokenizer: m.tokenizer.clone(),
+            unnorm_key: m.unnorm_key.clone(),
+            ..Default::default()
+        };
         let t0 = std::time::Instant::now();
         let policy = a4a_models::load(&dir, &opts).map_err(load_err)?;
         let version = checkpoint_version(&dir).map_err(load_err)?;

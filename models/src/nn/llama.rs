@@ -5,9 +5,12 @@
 //! Batch-first and stateless: sequences of different lengths share a batch by left padding, each
 //! with its own positions and key mask, so that a batch equals its singles; the KV cache is an
 //! explicit argument owned by the caller. Attention is causal or fully bidirectional (OpenVLA-OFT).
+//!
+//! Computes in the dtype of its weights, as `transformers` does after `.to(dtype)`: masks and RoPE
+//! tables in that dtype, softmax and the RMSNorm statistics in F32 (the reference upcasts both).
 
 use candle_core::{DType, Device, Module, Result, Tensor};
-use candle_nn::{Embedding, Linear, RmsNorm, VarBuilder};
+use candle_nn::{Embedding, Linear, VarBuilder};
 use serde::Deserialize;
 
 /// Width of one attention head in every Llama-2 checkpoint; head counts follow from it when the
@@ -109,8 +112,8 @@ impl SeqLayout {
             .collect()
     }
 
-    /// Additive mask `[B, 1, T, S]`, or `None` when every key is visible.
-    fn mask(&self, seq_len: usize, dev: &Device) -> Result<Option<Tensor>> {
+    /// Additive mask `[B, 1, T, S]` in `dtype`, or `None` when every key is visible.
+    fn mask(&self, seq_len: usize, dtype: DType, dev: &Device) -> Result<Option<Tensor>> {
         let total = self.offset + seq_len;
         let padded = self.pad_left.iter().any(|&p| p > 0);
         if !padded && (self.kind == AttentionKind::Bidirectional || seq_len == 1) {
@@ -130,7 +133,7 @@ impl SeqLayout {
                 }
             }
         }
-        Tensor::from_vec(m, (b_sz, 1, seq_len, total), dev).map(Some)
+        Tensor::from_vec(m, (b_sz, 1, seq_len, total), dev)?.to_dtype(dtype).map(Some)
     }
 }
 
@@ -167,8 +170,9 @@ impl Rotary {
         Rotary { inv_freq }
     }
 
-    /// cos and sin `[B, T, head_dim / 2]` for per-sequence positions.
-    fn cos_sin(&self, positions: &[Vec<u32>], dev: &Device) -> Result<(Tensor, Tensor)> {
+    /// cos and sin `[B, T, head_dim / 2]` for per-sequence positions, computed in F32 and then
+    /// cast to `dtype` (transformers' `cos.to(dtype=x.dtype)`).
+    fn cos_sin(&self, positions: &[Vec<u32>], dtype: DType, dev: &Device) -> Result<(Tensor, Tensor)> {
         let b_sz = positions.len();
         let seq_len = positions.first().map_or(0, Vec::len);
         let half = self.inv_freq.len();
@@ -181,7 +185,36 @@ impl Rotary {
                 sin.push(angle.sin());
             }
         }
-        Ok((Tensor::from_vec(cos, (b_sz, seq_len, half), dev)?, Tensor::from_vec(sin, (b_sz, seq_len, half), dev)?))
+        let table = |v: Vec<f32>| Tensor::from_vec(v, (b_sz, seq_len, half), dev)?.to_dtype(dtype);
+        Ok((table(cos)?, table(sin)?))
+    }
+}
+
+/// `LlamaRMSNorm`: in F32 the fused kernel; in a half dtype the reference's order, normalised in
+/// F32 and rounded to the dtype before the (half-precision) multiply by the weight.
+struct RmsNorm {
+    weight: Tensor,
+    /// Ones in the weight's dtype: the fused kernel then returns `x · rsqrt(mean(x²) + eps)`
+    /// computed in F32 and rounded once, i.e. `h32.to(dtype)`.
+    ones: Option<Tensor>,
+    eps: f64,
+}
+
+impl RmsNorm {
+    fn new(size: usize, eps: f64, vb: VarBuilder) -> Result<Self> {
+        let weight = vb.get(size, "weight")?;
+        let ones = if weight.dtype() == DType::F32 { None } else { Some(weight.ones_like()?) };
+        Ok(RmsNorm { weight, ones, eps })
+    }
+}
+
+impl Module for RmsNorm {
+    fn forward(&self, xs: &Tensor) -> Result<Tensor> {
+        let xs = xs.contiguous()?;
+        match &self.ones {
+            None => candle_nn::ops::rms_norm(&xs, &self.weight, self.eps as f32),
+            Some(ones) => candle_nn::ops::rms_norm(&xs, ones, self.eps as f32)?.broadcast_mul(&self.weight),
+        }
     }
 }
 
@@ -234,7 +267,8 @@ impl Attention {
         if let Some(m) = mask {
             scores = scores.broadcast_add(m)?;
         }
-        let probs = candle_nn::ops::softmax_last_dim(&scores)?;
+        // transformers: `softmax(scores, dtype=float32).to(q.dtype)`.
+        let probs = candle_nn::ops::softmax_last_dim(&scores.to_dtype(DType::F32)?)?.to_dtype(q.dtype())?;
         let out = probs.matmul(&v)?.transpose(1, 2)?.reshape((b_sz, seq_len, self.num_heads * self.head_dim))?;
         self.o_proj.forward(&out)
     }
@@ -272,7 +306,9 @@ impl Mlp {
 
 impl Module for Mlp {
     fn forward(&self, xs: &Tensor) -> Result<Tensor> {
-        let gate = candle_nn::ops::silu(&self.gate_proj.forward(xs)?)?;
+        // SiLU in F32, rounded once, as PyTorch's half-precision kernels compute it.
+        let gate = self.gate_proj.forward(xs)?;
+        let gate = candle_nn::ops::silu(&gate.to_dtype(DType::F32)?)?.to_dtype(gate.dtype())?;
         self.down_proj.forward(&(gate * self.up_proj.forward(xs)?)?)
     }
 }
@@ -287,9 +323,9 @@ struct DecoderLayer {
 impl DecoderLayer {
     fn new(d: &LlamaDims, eps: f64, vb: VarBuilder) -> Result<Self> {
         Ok(DecoderLayer {
-            input_layernorm: candle_nn::rms_norm(d.hidden_size, eps, vb.pp("input_layernorm"))?,
+            input_layernorm: RmsNorm::new(d.hidden_size, eps, vb.pp("input_layernorm"))?,
             self_attn: Attention::new(d, vb.pp("self_attn"))?,
-            post_attention_layernorm: candle_nn::rms_norm(d.hidden_size, eps, vb.pp("post_attention_layernorm"))?,
+            post_attention_layernorm: RmsNorm::new(d.hidden_size, eps, vb.pp("post_attention_layernorm"))?,
             mlp: Mlp::new(d, vb.pp("mlp"))?,
         })
     }
@@ -373,7 +409,7 @@ impl Llama {
         let layers = (0..num_layers)
             .map(|i| DecoderLayer::new(&dims, cfg.rms_norm_eps, vb_l.pp(i)))
             .collect::<Result<Vec<_>>>()?;
-        let norm = candle_nn::rms_norm(hidden_size, cfg.rms_norm_eps, vb_m.pp("norm"))?;
+        let norm = RmsNorm::new(hidden_size, cfg.rms_norm_eps, vb_m.pp("norm"))?;
         let lm_head = match (with_lm_head, cfg.tie_word_embeddings) {
             (false, _) => None,
             (true, true) => Some(Linear::new(embed.clone(), None)),
@@ -410,9 +446,9 @@ impl Llama {
         if cached != layout.offset {
             candle_core::bail!("layout offset {} but the cache holds {cached} slots", layout.offset);
         }
-        let dev = xs.device();
-        let cos_sin = self.rotary.cos_sin(&layout.positions(seq_len), dev)?;
-        let mask = layout.mask(seq_len, dev)?;
+        let (dev, dtype) = (xs.device(), xs.dtype());
+        let cos_sin = self.rotary.cos_sin(&layout.positions(seq_len), dtype, dev)?;
+        let mask = layout.mask(seq_len, dtype, dev)?;
         let mut xs = xs.clone();
         for (i, layer) in self.layers.iter().enumerate() {
             let layer_cache = cache.as_mut().and_then(|c| c.layers.get_mut(i));
@@ -474,16 +510,18 @@ mod tests {
     #[test]
     fn masks_hide_padding_and_the_future() {
         let layout = SeqLayout { pad_left: vec![0, 2], offset: 0, kind: AttentionKind::Causal };
-        let mask = layout.mask(3, &Device::Cpu).unwrap().unwrap().squeeze(1).unwrap().to_vec3::<f32>().unwrap();
+        let mask =
+            layout.mask(3, DType::F32, &Device::Cpu).unwrap().unwrap().squeeze(1).unwrap().to_vec3::<f32>().unwrap();
         let inf = f32::NEG_INFINITY;
         assert_eq!(mask[0], vec![vec![0., inf, inf], vec![0., 0., inf], vec![0., 0., 0.]]);
         // Sequence 1 starts at slot 2; its padding rows see only themselves.
         assert_eq!(mask[1], vec![vec![0., inf, inf], vec![inf, 0., inf], vec![inf, inf, 0.]]);
         assert_eq!(layout.positions(3), vec![vec![0, 1, 2], vec![0, 0, 0]]);
         let bidir = SeqLayout { pad_left: vec![0, 0], offset: 0, kind: AttentionKind::Bidirectional };
-        assert!(bidir.mask(3, &Device::Cpu).unwrap().is_none());
+        assert!(bidir.mask(3, DType::F32, &Device::Cpu).unwrap().is_none());
         let decode = SeqLayout { pad_left: vec![0, 2], offset: 3, kind: AttentionKind::Causal };
-        let mask = decode.mask(1, &Device::Cpu).unwrap().unwrap().squeeze(1).unwrap().to_vec3::<f32>().unwrap();
+        let mask =
+            decode.mask(1, DType::F32, &Device::Cpu).unwrap().unwrap().squeeze(1).unwrap().to_vec3::<f32>().unwrap();
         assert_eq!(mask[1], vec![vec![inf, inf, 0., 0.]]);
         assert_eq!(decode.positions(1), vec![vec![3], vec![1]]);
     }

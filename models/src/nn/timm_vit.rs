@@ -7,8 +7,11 @@
 //! fused `qkv`, exact GELU, LayerNorm eps 1e-6. Prismatic reads the output of the second-to-last
 //! block (`get_intermediate_layers(n={depth - 2})`, no final norm) without the prefix tokens, so
 //! the last block, `norm` and SigLIP's `attn_pool` are never loaded.
+//!
+//! Computes in the dtype of its weights; softmax runs in F32 and LayerNorm accumulates in F32
+//! (candle's kernel, like PyTorch's, rounds once at the end).
 
-use candle_core::{Module, Result, Tensor};
+use candle_core::{DType, Module, Result, Tensor};
 use candle_nn::{LayerNorm, LayerNormConfig, Linear, VarBuilder};
 
 /// timm's LayerNorm epsilon for these models.
@@ -80,7 +83,8 @@ impl Module for Attention {
         let k = qkv.get(1)?.contiguous()?;
         let v = qkv.get(2)?.contiguous()?;
         let scale = 1.0 / (self.head_dim as f64).sqrt();
-        let probs = candle_nn::ops::softmax_last_dim(&(q.matmul(&k.t()?)? * scale)?)?;
+        let scores = (q.matmul(&k.t()?)? * scale)?;
+        let probs = candle_nn::ops::softmax_last_dim(&scores.to_dtype(DType::F32)?)?.to_dtype(q.dtype())?;
         let out = probs.matmul(&v)?.transpose(1, 2)?.reshape((b_sz, n, dim))?;
         self.proj.forward(&out)
     }

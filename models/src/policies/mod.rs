@@ -2,7 +2,7 @@
 
 use std::path::{Path, PathBuf};
 
-use candle_core::Device;
+use candle_core::{DType, Device};
 
 use crate::error::{PolicyError, Result};
 use crate::policy::{Family, Policy};
@@ -21,11 +21,13 @@ pub struct LoadOptions {
     pub tokenizer: Option<PathBuf>,
     /// Dataset statistics key used when a request names none (OpenVLA, Octo).
     pub unnorm_key: Option<String>,
+    /// Dtype of the weights and of the compute that the reference runs in that dtype.
+    pub dtype: DType,
 }
 
 impl Default for LoadOptions {
     fn default() -> Self {
-        LoadOptions { device: Device::Cpu, tokenizer: None, unnorm_key: None }
+        LoadOptions { device: Device::Cpu, tokenizer: None, unnorm_key: None, dtype: DType::F32 }
     }
 }
 

@@ -16,6 +16,11 @@
 //! the robot interfaces for point ones (`docs/model-formats.md`): a point-state token after the
 //! patches, then OpenVLA greedily decodes `N·H·3` residual tokens with the same bins, and OFT
 //! regresses `[H, N·3]` residuals from `H·T` placeholders with its L1 head.
+//!
+//! dtype ([`LoadOptions::dtype`]): weights are loaded and every network runs in it, as the
+//! references' bf16 deploy paths run (`torch_dtype=torch.bfloat16`; OFT also casts its action
+//! head and proprio projector to bf16). F32 stays where they keep it: softmax, the RMSNorm and
+//! LayerNorm statistics, logits for the argmax, and the un-normalisation (f64 on the host).
 
 use std::collections::{BTreeMap, HashMap};
 use std::path::{Path, PathBuf};
@@ -267,6 +272,7 @@ pub struct Prismatic {
     fused_featurizer: TimmVit,
     projector: Projector,
     llm: Llama,
+    dtype: DType,
 }
 
 impl Prismatic {
@@ -290,7 +296,12 @@ impl Prismatic {
         let llm = Llama::new(&cfg.text_config, with_lm_head, vb.pp("language_model"))?;
         let vision_dim = featurizer.dims().embed_dim + fused_featurizer.dims().embed_dim;
         let projector = Projector::new(vision_dim, llm.dims().hidden_size, vb.pp("projector"))?;
-        Ok(Prismatic { featurizer, fused_featurizer, projector, llm })
+        Ok(Prismatic { featurizer, fused_featurizer, projector, llm, dtype: vb.dtype() })
+    }
+
+    /// The dtype of the weights and of the compute.
+    pub fn dtype(&self) -> DType {
+        self.dtype
     }
 
     /// The decoder.
@@ -303,9 +314,11 @@ impl Prismatic {
         self.featurizer.dims().num_patches
     }
 
-    /// Pixel values `[N, 6, H, W]` (DINO-normalised RGB, then SigLIP-normalised) -> projected
-    /// patch embeddings `[N, num_patches, hidden]`.
+    /// Pixel values `[N, 6, H, W]` (DINO-normalised RGB, then SigLIP-normalised; any float
+    /// dtype, cast to the model's like the reference's `.to(dtype)`) -> projected patch
+    /// embeddings `[N, num_patches, hidden]`.
     pub fn patches(&self, pixel_values: &Tensor) -> candle_core::Result<Tensor> {
+        let pixel_values = pixel_values.to_dtype(self.dtype)?;
         let dino = self.featurizer.forward(&pixel_values.narrow(1, 0, 3)?.contiguous()?)?;
         let siglip = self.fused_featurizer.forward(&pixel_values.narrow(1, 3, 3)?.contiguous()?)?;
         self.projector.forward(&Tensor::cat(&[dino, siglip], D::Minus1)?)
@@ -535,8 +548,9 @@ fn load_point_interfaces(
     hidden: usize,
     weights: &std::sync::Arc<Weights>,
     model_file: &Path,
-    device: &Device,
+    opts: &LoadOptions,
 ) -> Result<StageOne> {
+    let (dtype, device) = (opts.dtype, &opts.device);
     let config_path = dir.join("config.json");
     let block_err = |reason: String| PolicyError::checkpoint(&config_path, format!("`a4a` block: {reason}"));
     let (point_projector, residual_head, origin) = if oft {
@@ -549,10 +563,10 @@ fn load_point_interfaces(
             a4a.tokens_per_step.ok_or_else(|| block_err("tokens_per_step is required for OpenVLA-OFT".into()))?;
         let pp_path = one_file(dir, "point_projector--")?;
         let point_projector =
-            ProprioProjector::new(hidden, read_head(&pp_path)?.var_builder(DType::F32, device)).map_err(at(dir))?;
+            ProprioProjector::new(hidden, read_head(&pp_path)?.var_builder(dtype, device)).map_err(at(dir))?;
         let head_path = one_file(dir, "residual_head--")?;
-        let head = L1RegressionActionHead::new(hidden, read_head(&head_path)?.var_builder(DType::F32, device))
-            .map_err(at(dir))?;
+        let head =
+            L1RegressionActionHead::new(hidden, read_head(&head_path)?.var_builder(dtype, device)).map_err(at(dir))?;
         if head.action_dim() != a4a.residual_dim() || head.tokens() != tokens {
             return Err(PolicyError::checkpoint(
                 &head_path,
@@ -577,7 +591,7 @@ fn load_point_interfaces(
         if a4a.tokens_per_step.is_some() {
             return Err(block_err("tokens_per_step is for OpenVLA-OFT only".into()));
         }
-        let vb = weights.var_builder(DType::F32, device).pp("point_projector");
+        let vb = weights.var_builder(dtype, device).pp("point_projector");
         (ProprioProjector::new(hidden, vb).map_err(at(dir))?, None, model_file.to_path_buf())
     };
     if point_projector.proprio_dim() != a4a.point_state_len() {
@@ -610,6 +624,19 @@ fn read_head(path: &Path) -> Result<std::sync::Arc<Weights>> {
 /// model directory (errors from [`Weights`] name the file, the key and the shapes).
 fn at(path: &Path) -> impl Fn(candle_core::Error) -> PolicyError + '_ {
     move |e| PolicyError::checkpoint(path, e.to_string())
+}
+
+/// Logs the load time and the process's resident and peak resident memory after a load.
+fn log_loaded(dir: &Path, dtype: DType, started: std::time::Instant) {
+    let (rss, peak) = checkpoint::memory_usage().unwrap_or_default();
+    tracing::info!(
+        dir = %dir.display(),
+        dtype = dtype.as_str(),
+        secs = started.elapsed().as_secs_f64(),
+        rss_bytes = rss,
+        peak_rss_bytes = peak,
+        "OpenVLA weights loaded"
+    );
 }
 
 /// Loads an OpenVLA (`oft` false) or OpenVLA-OFT (`oft` true) checkpoint directory.
@@ -677,9 +704,17 @@ pub fn load(dir: &Path, opts: &LoadOptions, oft: bool) -> Result<OpenVla> {
     })?;
 
     let device = opts.device.clone();
+    let dtype = opts.dtype;
+    if !matches!(dtype, DType::F32 | DType::BF16 | DType::F16) {
+        return Err(PolicyError::checkpoint(
+            dir,
+            format!("dtype {} is not supported (f32, bf16, f16)", dtype.as_str()),
+        ));
+    }
+    let started = std::time::Instant::now();
     let files = checkpoint::safetensors_files(dir, "model")?;
     let weights = Weights::open(&files)?;
-    let net = Prismatic::new(&cfg, !oft, weights.var_builder(DType::F32, &device)).map_err(at(dir))?;
+    let net = Prismatic::new(&cfg, !oft, weights.var_builder(dtype, &device)).map_err(at(dir))?;
     let vocab = net.llm().dims().vocab_size;
     if cfg.pad_to_multiple_of >= vocab || cfg.n_action_bins < 2 || cfg.n_action_bins > vocab - cfg.pad_to_multiple_of {
         return Err(PolicyError::checkpoint(
@@ -694,7 +729,7 @@ pub fn load(dir: &Path, opts: &LoadOptions, oft: bool) -> Result<OpenVla> {
 
     let hidden = net.llm().dims().hidden_size;
     if let Some(a4a) = a4a {
-        let stage_one = load_point_interfaces(dir, &a4a, oft, hidden, &weights, &files[0], &device)?;
+        let stage_one = load_point_interfaces(dir, &a4a, oft, hidden, &weights, &files[0], opts)?;
         let cameras = if oft {
             // OFT records its platform nowhere but in the sizes of the robot's statistics.
             let platform = cfg
@@ -735,8 +770,9 @@ pub fn load(dir: &Path, opts: &LoadOptions, oft: bool) -> Result<OpenVla> {
             normalized: true,
             unnorm_keys: Vec::new(),
             default_unnorm_key: None,
-            dtype: "f32".into(),
+            dtype: dtype.as_str().into(),
         };
+        log_loaded(dir, dtype, started);
         return Ok(OpenVla {
             spec,
             net,
@@ -755,11 +791,12 @@ pub fn load(dir: &Path, opts: &LoadOptions, oft: bool) -> Result<OpenVla> {
     }
     let oft = if oft {
         let head_path = one_file(dir, "action_head--")?;
-        let head = L1RegressionActionHead::new(hidden, read_head(&head_path)?.var_builder(DType::F32, &device))
-            .map_err(at(dir))?;
+        let head =
+            L1RegressionActionHead::new(hidden, read_head(&head_path)?.var_builder(dtype, &device)).map_err(at(dir))?;
         let proprio_path = one_file(dir, "proprio_projector--")?;
-        let proprio = ProprioProjector::new(hidden, read_head(&proprio_path)?.var_builder(DType::F32, &device))
-            .map_err(at(dir))?;
+        // The reference casts the projector to the model dtype before loading its F32 state dict.
+        let proprio =
+            ProprioProjector::new(hidden, read_head(&proprio_path)?.var_builder(dtype, &device)).map_err(at(dir))?;
         if head.tokens() != head.action_dim() {
             return Err(PolicyError::checkpoint(
                 &head_path,
@@ -837,8 +874,9 @@ pub fn load(dir: &Path, opts: &LoadOptions, oft: bool) -> Result<OpenVla> {
         normalized: true,
         unnorm_keys,
         default_unnorm_key,
-        dtype: "f32".into(),
+        dtype: dtype.as_str().into(),
     };
+    log_loaded(dir, dtype, started);
     Ok(OpenVla {
         spec,
         net,
@@ -952,7 +990,7 @@ impl OpenVla {
             parts.push(text.narrow(0, 1, job.ids.len() - 1)?);
             if let Some(n_actions) = placeholders {
                 // The action placeholders: their embeddings are zeroed, so their ids never matter.
-                parts.push(Tensor::zeros((n_actions, hidden), DType::F32, &self.device)?);
+                parts.push(Tensor::zeros((n_actions, hidden), vision.dtype(), &self.device)?);
                 let stop = Tensor::new(&[OFT_STOP_TOKEN], &self.device)?.unsqueeze(0)?;
                 parts.push(llm.embed(&stop)?.squeeze(0)?);
             }
@@ -965,7 +1003,7 @@ impl OpenVla {
             .into_iter()
             .zip(&pad)
             .map(|(s, &p)| {
-                if p == 0 { Ok(s) } else { Tensor::cat(&[Tensor::zeros((p, hidden), DType::F32, &self.device)?, s], 0) }
+                if p == 0 { Ok(s) } else { Tensor::cat(&[Tensor::zeros((p, hidden), s.dtype(), &self.device)?, s], 0) }
             })
             .collect::<candle_core::Result<Vec<_>>>()?;
         Ok((Tensor::stack(&padded, 0)?, pad, lens))
@@ -1040,7 +1078,8 @@ impl OpenVla {
         if proprio.len() != b_sz * p_dim {
             return Err(PolicyError::Internal("a prepared OFT job has no state".into()));
         }
-        let ptok = oft.proprio_projector.forward(&Tensor::from_vec(proprio, (b_sz, p_dim), &self.device)?)?;
+        let proprio = Tensor::from_vec(proprio, (b_sz, p_dim), &self.device)?.to_dtype(vision.dtype())?;
+        let ptok = oft.proprio_projector.forward(&proprio)?;
         let vision = Tensor::cat(&[vision.clone(), ptok.unsqueeze(1)?], 1)?;
         let num_patches = vision.dim(1)?;
         let (xs, pad, _) = self.sequences(jobs, &vision, Some(oft.chunk * oft.action_head.action_dim()))?;
@@ -1058,7 +1097,8 @@ impl OpenVla {
             })
             .collect::<candle_core::Result<Vec<_>>>()?;
         let actions_hidden = Tensor::stack(&slices, 0)?.reshape((b_sz, oft.chunk, a_dim * hidden_size))?;
-        let normalized: Vec<Vec<Vec<f32>>> = oft.action_head.forward(&actions_hidden)?.to_vec3()?;
+        let normalized: Vec<Vec<Vec<f32>>> =
+            oft.action_head.forward(&actions_hidden)?.to_dtype(DType::F32)?.to_vec3()?;
         let mut outputs = Vec::with_capacity(b_sz);
         for (item, (job, chunk)) in jobs.iter().zip(normalized).enumerate() {
             let st = &self.job_stats(&job.unnorm_key)?.action;
@@ -1094,7 +1134,8 @@ impl OpenVla {
             .collect::<Result<_>>()?;
         let dim = s1.point_projector.proprio_dim();
         let states: Vec<f32> = points.iter().flat_map(|(_, s)| s.iter().copied()).collect();
-        let ptok = s1.point_projector.forward(&Tensor::from_vec(states, (b_sz, dim), &self.device)?)?;
+        let states = Tensor::from_vec(states, (b_sz, dim), &self.device)?.to_dtype(vision.dtype())?;
+        let ptok = s1.point_projector.forward(&states)?;
         let vision = Tensor::cat(&[vision.clone(), ptok.unsqueeze(1)?], 1)?;
         let stride = s1.a4a.residual_dim();
         let stats = &s1.a4a.residual_stats;
@@ -1112,7 +1153,7 @@ impl OpenVla {
                     .map(|(i, job)| hidden.get(i)?.narrow(0, pad[i] + num_patches + job.ids.len() - 1, n_ph))
                     .collect::<candle_core::Result<Vec<_>>>()?;
                 let x = Tensor::stack(&slices, 0)?.reshape((b_sz, horizon, tokens * hidden_size))?;
-                head.forward(&x)?.flatten_from(1)?.to_vec2()?
+                head.forward(&x)?.flatten_from(1)?.to_dtype(DType::F32)?.to_vec2()?
             }
             None => {
                 let n = points[0].0.horizon * stride;

@@ -8,7 +8,9 @@ Networks come from the reference libraries themselves: timm `VisionTransformer`s
 `projector.` / `language_model.`). The outputs follow `predict_action` of OpenVLA (greedy
 `generate` over the full vocabulary, bin centres, q01/q99 un-normalisation with the mask) and of
 OpenVLA-OFT (bidirectional single pass, zeroed placeholders, the shifted action slice, the L1
-MLP-ResNet head, un-normalisation with +1e-8), computed in float32 from bfloat16-rounded weights.
+MLP-ResNet head, un-normalisation with +1e-8), computed in float32 from bfloat16-rounded weights,
+and once more on the references' bfloat16 path (`cases/cases_bf16.json`): every module `.to(bf16)`
+(OFT's action head and proprio projector too), bf16 pixel values and proprio, outputs `.float()`.
 
 Head dims are the real ones (DINOv2 64, SigLIP 72, Llama 128); widths and depths are tiny. The
 vocabulary keeps the real layout (byte-fallback tokens at 3..258, 256 action tokens at the top of
@@ -17,6 +19,7 @@ of 32000, so that the checkpoints stay small.
 
 Usage: make_fixtures.py OUT_DIR   (OUT_DIR is normally fixtures/openvla)
 """
+import copy
 import json
 import math
 import os
@@ -259,9 +262,16 @@ class Prismatic:
                 sd[prefix + k] = v.detach().to(torch.bfloat16).contiguous().clone()
         return sd
 
+    def to(self, dtype):
+        """A copy with every module in `dtype` (the deploy path's `torch_dtype=torch.bfloat16`)."""
+        other = copy.copy(self)
+        for name in ("dino", "sig", "projector", "llm"):
+            setattr(other, name, copy.deepcopy(getattr(self, name)).to(dtype))
+        return other
+
     def patches(self, pixel_values):
         """[6, 224, 224] (DINO-normalised RGB, then SigLIP-normalised) -> projected [1, 256, H]."""
-        x = pixel_values[None]
+        x = pixel_values[None].to(self.llm.dtype)
         dino = self.dino.get_intermediate_layers(x[:, :3], n={len(self.dino.blocks) - 2})[0]
         sig = self.sig.get_intermediate_layers(x[:, 3:], n={len(self.sig.blocks) - 2})[0]
         return self.projector(torch.cat([dino, sig], dim=2))
@@ -438,6 +448,7 @@ def prompt_ids(tok, instruction):
 
 # ---- OpenVLA --------------------------------------------------------------------------------
 def openvla_case(model, tok, items, norm_stats):
+    """Runs in the dtype of `model`; every value written is float32."""
     emb = model.llm.get_input_embeddings()
     out = []
     for image, instruction, key in items:
@@ -473,6 +484,7 @@ def openvla_case(model, tok, items, norm_stats):
 
 # ---- OpenVLA-OFT ----------------------------------------------------------------------------
 def oft_case(model, action_head, proprio_projector, tok, items, norm_stats):
+    """Runs in the dtype of `model` (the heads must be in it too); values written are float32."""
     emb = model.llm.get_input_embeddings()
     n_actions = CHUNK * ACTION_DIM
     out = []
@@ -484,13 +496,13 @@ def oft_case(model, action_head, proprio_projector, tok, items, norm_stats):
         proprio = normalize_proprio(np.asarray(state, dtype=np.float32), st["proprio"])
         with torch.no_grad():
             patches = torch.cat([model.patches(pixel_values(img, center_crop=True)) for img in images], dim=1)
-            ptok = proprio_projector(torch.tensor(proprio, dtype=torch.float32)[None])
+            ptok = proprio_projector(torch.tensor(proprio, dtype=torch.float32)[None].to(model.llm.dtype))
             vision = torch.cat([patches, ptok[:, None]], dim=1)
             e = emb(torch.tensor([oft_ids]))
             e[:, len(ids) : len(ids) + n_actions] = 0.0
             seq = torch.cat([e[:, :1], vision, e[:, 1:]], dim=1)
             n = seq.shape[1]
-            full = torch.ones(1, 1, n, n)  # a 4-D all-ones mask: every token attends to every token
+            full = torch.ones(1, 1, n, n, dtype=seq.dtype)  # 4-D all-ones: every token sees every token
             hidden = model.llm(inputs_embeds=seq, attention_mask=full, output_hidden_states=True).hidden_states[-1]
             num_patches = vision.shape[1]
             start = num_patches + num_prompt_tokens  # the 29871 position: the slice is shifted by one
@@ -626,6 +638,27 @@ def main():
         "oft": {"model": "oft_tiny", "items": of},
     })
 
+    # The bf16 deploy path on the same checkpoints and inputs.
+    bf16 = torch.bfloat16
+    ov16 = openvla_case(openvla.to(bf16), tok, [(images[i], t, k) for i, t, k in ov_items], ov_stats)
+    of16 = oft_case(oft.to(bf16), copy.deepcopy(action_head).to(bf16), copy.deepcopy(proprio_projector).to(bf16), tok,
+                    [([images[c] for c in cams], s, t, k) for cams, s, t, k in oft_items], oft_stats)
+    tensors16 = {}
+    for i, c in enumerate(ov16):
+        patches = c.pop("projected_patches")
+        if i == 0:
+            tensors16["openvla.0.projected_patches"] = patches.contiguous()
+        tensors16[f"openvla.{i}.logits_step0"] = c.pop("logits_step0").contiguous()
+        c["image"] = ov_items[i][0]
+    for i, c in enumerate(of16):
+        c["images"] = {"image": oft_items[i][0][0], "wrist_image": oft_items[i][0][1]}
+    save_file(tensors16, os.path.join(cases_dir, "cases_bf16.safetensors"))
+    write_json(os.path.join(cases_dir, "cases_bf16.json"), {
+        "dtype": "bfloat16",
+        "openvla": {"model": "openvla_tiny", "items": ov16},
+        "oft": {"model": "oft_tiny", "items": of16},
+    })
+
     # Pre-processing on its own: PIL bicubic resizes and the TF-style centre crop, on small images.
     pre = {}
     for name, (h, w, oh, ow) in {"down": (50, 60, 29, 37), "up": (20, 30, 41, 45), "mixed": (64, 20, 24, 48)}.items():
@@ -642,6 +675,8 @@ def main():
     llama_case(os.path.join(OUT, "llama_2head"))
     print("OpenVLA tokens:", [c["action_tokens"] for c in ov])
     print("OFT first actions:", [np.round(c["action"][0], 4).tolist() for c in of])
+    print("OpenVLA bf16 tokens:", [c["action_tokens"] for c in ov16])
+    print("OFT bf16 first actions:", [np.round(c["action"][0], 4).tolist() for c in of16])
 
 
 if __name__ == "__main__":
