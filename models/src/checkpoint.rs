@@ -16,8 +16,8 @@ use crate::error::{PolicyError, Result};
 pub fn memory_usage() -> Option<(u64, u64)> {
     let status = std::fs::read_to_string("/proc/self/status").ok()?;
     let field = |name: &str| -> Option<u64> {
-        let line = status.lines().find(|l| l.starts_with(name))?;
-        let kb: u64 = line[name.len()..].trim().trim_end_matches("kB").trim().parse().ok()?;
+        let value = status.lines().find_map(|l| l.strip_prefix(name))?;
+        let kb: u64 = value.trim().trim_end_matches("kB").trim().parse().ok()?;
         Some(kb * 1024)
     };
     Some((field("VmRSS:")?, field("VmHWM:")?))
