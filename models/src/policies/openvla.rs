@@ -670,8 +670,14 @@ pub fn load(dir: &Path, opts: &LoadOptions, oft: bool) -> Result<OpenVla> {
     }
 
     let tokenizer_path = opts.tokenizer.clone().unwrap_or_else(|| dir.join("tokenizer.json"));
-    let tokenizer = tokenizers::Tokenizer::from_file(&tokenizer_path)
+    let mut tokenizer = tokenizers::Tokenizer::from_file(&tokenizer_path)
         .map_err(|e| PolicyError::checkpoint(&tokenizer_path, format!("not a readable tokenizer: {e}")))?;
+    // `PrismaticProcessor` tokenizes with `padding=False, truncation=None`, which switches off
+    // whatever padding and truncation the file was saved with.
+    tokenizer.with_padding(None);
+    tokenizer
+        .with_truncation(None)
+        .map_err(|e| PolicyError::checkpoint(&tokenizer_path, format!("not a usable tokenizer: {e}")))?;
     let space_token = tokenizer.token_to_id(SPACE_PIECE).ok_or_else(|| {
         PolicyError::checkpoint(&tokenizer_path, format!("no {SPACE_PIECE:?} piece in the vocabulary"))
     })?;

@@ -829,6 +829,26 @@ pub struct Pi0Policy {
     device: Device,
 }
 
+/// The tokenizer as lerobot's `TokenizerProcessorStep` calls it: `padding="max_length",
+/// truncation=True, max_length` on every prompt, which replaces whatever padding and truncation
+/// the file was saved with (the right side, as `padding_side` / `truncation_side` default). The
+/// pads are masked, so the unpadded encoding is the same prompt.
+fn prompt_tokenizer(path: &Path, max_length: usize) -> Result<tokenizers::Tokenizer> {
+    use tokenizers::PostProcessor as _;
+    let mut tok = tokenizers::Tokenizer::from_file(path).map_err(|e| PolicyError::checkpoint(path, e.to_string()))?;
+    let special = tok.get_post_processor().map_or(0, |p| p.added_tokens(false));
+    if max_length <= special {
+        return Err(PolicyError::checkpoint(
+            path,
+            format!("a prompt length of {max_length} leaves no room beside {special} special tokens"),
+        ));
+    }
+    tok.with_padding(None);
+    tok.with_truncation(Some(tokenizers::TruncationParams { max_length, ..Default::default() }))
+        .map_err(|e| PolicyError::checkpoint(path, format!("max_length {max_length}: {e}")))?;
+    Ok(tok)
+}
+
 impl Pi0Policy {
     /// Loads a LeRobot π0 / π0.5 directory. `tokenizer` overrides `dir/tokenizer.json`; without
     /// either, only pre-tokenised instructions are accepted.
@@ -879,12 +899,14 @@ impl Pi0Policy {
             ));
         }
 
+        let default_len = match variant {
+            Variant::Pi0 => 48,
+            Variant::Pi05 => 200,
+        };
+        let max_length = max_length_step.or(config.tokenizer_max_length).unwrap_or(default_len);
         let tokenizer_path = tokenizer.map(Path::to_path_buf).unwrap_or_else(|| dir.join(TOKENIZER_FILE));
         let tokenizer = if tokenizer_path.is_file() {
-            Some(
-                tokenizers::Tokenizer::from_file(&tokenizer_path)
-                    .map_err(|e| PolicyError::checkpoint(&tokenizer_path, e.to_string()))?,
-            )
+            Some(prompt_tokenizer(&tokenizer_path, max_length)?)
         } else if tokenizer.is_some() {
             return Err(PolicyError::checkpoint(&tokenizer_path, "tokenizer file not found"));
         } else {
@@ -892,11 +914,6 @@ impl Pi0Policy {
             None
         };
         let pad_id = tokenizer.as_ref().and_then(|t| t.token_to_id(PAD_TOKEN)).unwrap_or(0);
-        let default_len = match variant {
-            Variant::Pi0 => 48,
-            Variant::Pi05 => 200,
-        };
-        let max_length = max_length_step.or(config.tokenizer_max_length).unwrap_or(default_len);
 
         let state_dim = config.feature("STATE").and_then(|f| f.shape.first().copied());
         if let Some(d) = state_dim
