@@ -5,7 +5,8 @@
 //!
 //! Differences from candle-transformers' T5 that matter for parity: the padding mask (masked
 //! keys get `f32::MIN` added to the position bias, as in `modeling_flax_t5.py`), so padded
-//! positions produce the same outputs as the reference; dimensions are read from the tensors.
+//! positions produce the same outputs as the reference; dimensions are read from the tensors,
+//! including the attention width `num_heads × d_kv`, which need not equal `d_model`.
 
 use candle_core::{DType, Module, Result, Tensor};
 use candle_nn::VarBuilder;
@@ -204,16 +205,19 @@ impl T5Encoder {
         let rel = block0.pp("0").pp("SelfAttention").pp("relative_attention_bias").get_unchecked("embedding")?;
         let (relative_attention_num_buckets, num_heads) = rel.dims2()?;
         let d_ff = block0.pp("1").pp("DenseReluDense").pp("wi").get_unchecked("kernel")?.dim(1)?;
+        // The attention width is heads × d_kv, which need not be d_model (t5-3b: 32 × 128 = 4096
+        // against d_model 1024).
+        let inner = block0.pp("0").pp("SelfAttention").pp("q").get_unchecked("kernel")?.dim(1)?;
         let num_layers = (0..)
             .take_while(|i| enc.pp("block").pp(i).pp("layer").pp("0").pp("layer_norm").contains_tensor("weight"))
             .count();
-        if num_heads == 0 || !d_model.is_multiple_of(num_heads) {
-            candle_core::bail!("T5: d_model {d_model} is not a multiple of {num_heads} heads");
+        if num_heads == 0 || inner == 0 || !inner.is_multiple_of(num_heads) {
+            candle_core::bail!("T5: attention width {inner} is not a positive multiple of {num_heads} heads");
         }
         let cfg = Config {
             vocab_size,
             d_model,
-            d_kv: d_model / num_heads,
+            d_kv: inner / num_heads,
             d_ff,
             num_layers,
             num_heads,
