@@ -14,6 +14,8 @@ use serde_json::Value;
 
 /// Actions and intermediates must match the reference this closely (float32 on both sides).
 const TOL: f32 = 1e-4;
+/// One projector's output, float32 on both sides.
+const HIDDEN_TOL: f32 = 1e-5;
 
 fn fixtures() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("../fixtures/openvla")
@@ -225,6 +227,26 @@ fn oft_matches_reference_one_by_one_and_batched() -> Result<()> {
     for (i, item) in items.iter().enumerate() {
         let d = max_diff(&actions(&batched[i])?.values, &floats(&item["action"]));
         assert!(d < TOL, "item {i}: batched actions differ from the reference by {d}");
+    }
+    Ok(())
+}
+
+#[test]
+fn oft_proprio_projector_runs_bf16_rounded_weights() -> Result<()> {
+    // proprio_projector--*.pt holds float32, but OFT casts the module to bfloat16 before loading
+    // it; the reference token is computed from the rounded weights, which the unrounded ones miss
+    // by far more than float32 noise.
+    let c = cases()?;
+    let policy = load("oft_tiny", true)?;
+    let projector = policy.proprio_projector().context("OFT has a proprio projector")?;
+    for (i, item) in c.items("oft")?.iter().enumerate() {
+        let proprio = floats(&item["normalized_proprio"]);
+        let n = proprio.len();
+        let token = Device::Cpu.with_context(|| {
+            candle_core::Module::forward(projector, &Tensor::from_vec(proprio, (1, n), &Device::Cpu)?)
+        })?;
+        let d = max_diff(&token.flatten_all()?.to_vec1::<f32>()?, &floats(&item["proprio_token"]));
+        assert!(d < HIDDEN_TOL, "item {i}: proprio token differs by {d}");
     }
     Ok(())
 }

@@ -411,6 +411,17 @@ impl ProprioProjector {
     pub fn proprio_dim(&self) -> usize {
         self.proprio_dim
     }
+
+    /// The projector with every parameter rounded to BF16 (and kept in its dtype). OFT's
+    /// `get_proprio_projector` moves the module to BF16 before `load_state_dict`, so the released
+    /// FP32 `.pt` tensors only ever act BF16-rounded (spec_openvla item 10).
+    pub fn rounded_to_bf16(self) -> candle_core::Result<Self> {
+        let round = |t: &Tensor| t.to_dtype(DType::BF16)?.to_dtype(t.dtype());
+        let linear = |l: &Linear| -> candle_core::Result<Linear> {
+            Ok(Linear::new(round(l.weight())?, l.bias().map(round).transpose()?))
+        };
+        Ok(ProprioProjector { fc1: linear(&self.fc1)?, fc2: linear(&self.fc2)?, proprio_dim: self.proprio_dim })
+    }
 }
 
 impl Module for ProprioProjector {
@@ -765,6 +776,7 @@ pub fn load(dir: &Path, opts: &LoadOptions, oft: bool) -> Result<OpenVla> {
             .map_err(at(dir))?;
         let proprio_path = one_file(dir, "proprio_projector--")?;
         let proprio = ProprioProjector::new(hidden, read_head(&proprio_path)?.var_builder(DType::F32, &device))
+            .and_then(ProprioProjector::rounded_to_bf16)
             .map_err(at(dir))?;
         if head.tokens() != head.action_dim() {
             return Err(PolicyError::checkpoint(
@@ -875,6 +887,11 @@ impl OpenVla {
         let mut v = Vec::with_capacity(6 * s * s);
         self.pixel_values(img, &mut v);
         Ok(Tensor::from_vec(v, (1, 6, s, s), &self.device)?)
+    }
+
+    /// OFT's proprio projector (`None` for OpenVLA and stage one).
+    pub fn proprio_projector(&self) -> Option<&ProprioProjector> {
+        self.oft.as_ref().map(|o| &o.proprio_projector)
     }
 
     /// Whether images get the 0.9-area centre crop.

@@ -8,7 +8,8 @@ Networks come from the reference libraries themselves: timm `VisionTransformer`s
 `projector.` / `language_model.`). The outputs follow `predict_action` of OpenVLA (greedy
 `generate` over the full vocabulary, bin centres, q01/q99 un-normalisation with the mask) and of
 OpenVLA-OFT (bidirectional single pass, zeroed placeholders, the shifted action slice, the L1
-MLP-ResNet head, un-normalisation with +1e-8), computed in float32 from bfloat16-rounded weights.
+MLP-ResNet head, un-normalisation with +1e-8), computed in float32 from bfloat16-rounded weights
+(the proprio projector too: its .pt file holds float32, which OFT rounds to bfloat16 at load).
 
 Head dims are the real ones (DINOv2 64, SigLIP 72, Llama 128); widths and depths are tiny. The
 vocabulary keeps the real layout (byte-fallback tokens at 3..258, 256 action tokens at the top of
@@ -503,6 +504,7 @@ def oft_case(model, action_head, proprio_projector, tok, items, norm_stats):
             "state": list(map(float, state)),
             "input_ids": ids,
             "normalized_proprio": proprio.tolist(),
+            "proprio_token": ptok[0].tolist(),
             "action_slice": [start, start + n_actions],
             "seq_len": n,
             "normalized_action": normalized.tolist(),
@@ -599,6 +601,9 @@ def main():
     write_checkpoint(oft_dir, oft, stale, tok, shards=1)  # dataset_statistics.json overrides these
     write_json(os.path.join(oft_dir, "dataset_statistics.json"), oft_stats)
     write_oft_heads(oft_dir, action_head, proprio_projector, step=5)
+    # The .pt keeps f32 values, but OFT's get_proprio_projector casts the module to bf16 before
+    # load_state_dict, so the reference runs on the rounded ones.
+    round_bf16_(proprio_projector)
     lo, hi = np.array(oft_stats["libero_tiny_no_noops"]["proprio"]["q01"]), np.array(
         oft_stats["libero_tiny_no_noops"]["proprio"]["q99"])
     states = [
