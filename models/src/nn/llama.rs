@@ -6,7 +6,7 @@
 //! with its own positions and key mask, so that a batch equals its singles; the KV cache is an
 //! explicit argument owned by the caller. Attention is causal or fully bidirectional (OpenVLA-OFT).
 
-use candle_core::{DType, Device, Module, Result, Tensor};
+use candle_core::{Device, Module, Result, Tensor};
 use candle_nn::{Embedding, Linear, RmsNorm, VarBuilder};
 use serde::Deserialize;
 
@@ -430,21 +430,19 @@ impl Llama {
     }
 }
 
-/// Index of the first maximum of each row of `[B, V]` logits (torch `argmax` semantics).
+/// Index of the first maximum of each row of `[B, V]` logits (torch `argmax` semantics), computed
+/// on the logits' device so that a decode step copies `B` ids instead of `B × V` floats. candle's
+/// own `argmax` keeps the first maximum on CPU but not in the CUDA block reduction (a tie between
+/// threads keeps the lower thread, whose index may be the larger), so the rule is spelled out:
+/// the smallest index whose value equals the row maximum.
 pub fn argmax_rows(logits: &Tensor) -> Result<Vec<u32>> {
-    let rows: Vec<Vec<f32>> = logits.to_dtype(DType::F32)?.to_vec2()?;
-    Ok(rows
-        .iter()
-        .map(|r| {
-            let mut best = 0;
-            for (i, &v) in r.iter().enumerate() {
-                if v > r[best] {
-                    best = i;
-                }
-            }
-            best as u32
-        })
-        .collect())
+    let (_, vocab) = logits.dims2()?;
+    let max = logits.max_keepdim(1)?;
+    let is_max = logits.broadcast_eq(&max)?;
+    let dev = logits.device();
+    let index = Tensor::arange(0u32, vocab as u32, dev)?.unsqueeze(0)?.broadcast_as(logits.shape())?;
+    let past_end = Tensor::new(vocab as u32, dev)?.broadcast_as(logits.shape())?;
+    is_max.where_cond(&index, &past_end)?.min(1)?.to_vec1()
 }
 
 /// The last slot's row of `[B, T, H]`, as `[B, H]`.
@@ -456,6 +454,7 @@ pub fn last_position(xs: &Tensor) -> Result<Tensor> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use candle_core::DType;
 
     #[test]
     fn text_config_defaults_are_llama_config_defaults() {
@@ -492,5 +491,24 @@ mod tests {
     fn argmax_takes_the_first_maximum() {
         let t = Tensor::new(&[[1f32, 3., 3.], [5., 0., 5.]], &Device::Cpu).unwrap();
         assert_eq!(argmax_rows(&t).unwrap(), vec![1, 0]);
+    }
+
+    #[test]
+    fn argmax_ties_far_apart_keep_the_first_in_every_dtype() {
+        // Rows as wide as OpenVLA's vocabulary, ties more than a reduction block apart, and a row
+        // whose maximum is negative; BF16 logits compare exactly like F32 ones.
+        let vocab = 32064;
+        let mut rows = vec![vec![0f32; vocab], vec![-7f32; vocab], vec![1f32; vocab]];
+        for &(row, i, v) in &[(0, 31000, 2.5f32), (0, 1025, 2.5), (0, 4097, 2.5), (1, 30000, -1.), (1, 29999, -2.)] {
+            rows[row][i] = v;
+        }
+        let flat: Vec<f32> = rows.concat();
+        let t = Tensor::from_vec(flat, (3, vocab), &Device::Cpu).unwrap();
+        assert_eq!(argmax_rows(&t).unwrap(), vec![1025, 30000, 0]);
+        assert_eq!(argmax_rows(&t.to_dtype(DType::BF16).unwrap()).unwrap(), vec![1025, 30000, 0]);
+        // A non-contiguous view (the last position of a [B, T, V] block).
+        let block = Tensor::stack(&[&t, &t.zeros_like().unwrap()], 1).unwrap();
+        let last = block.narrow(1, 0, 1).unwrap().squeeze(1).unwrap();
+        assert_eq!(argmax_rows(&last).unwrap(), vec![1025, 30000, 0]);
     }
 }
