@@ -173,7 +173,11 @@ impl FileConfig {
     }
 }
 
-/// Parses `cpu` / `cuda:N` (`cuda` alone means `cuda:0`).
+/// Parses `cpu` / `cuda:N` (`cuda` alone means `cuda:0`) and opens the device.
+///
+/// A CUDA device gets one explicit stream rather than cudarc's per-thread default stream: the
+/// weights are uploaded on the loading thread and used (and freed) on the model thread, and one
+/// stream orders those copies before the first forward without events.
 pub fn parse_device(s: &str) -> Result<Device, ConfigError> {
     let bad = |why: String| ConfigError::Invalid(format!("device {s:?}: {why}"));
     match s {
@@ -187,8 +191,20 @@ pub fn parse_device(s: &str) -> Result<Device, ConfigError> {
                     .ok_or_else(|| bad("expected cuda:N".into()))?,
                 None => return Err(bad("expected cpu or cuda:N".into())),
             };
-            Device::new_cuda(ordinal).map_err(|e| bad(e.to_string()))
+            Device::new_cuda_with_stream(ordinal).map_err(|e| bad(device_error(e)))
         }
+    }
+}
+
+/// One line for a device that does not open: candle appends a multi-line backtrace to its errors
+/// whenever `RUST_BACKTRACE` is set, which says nothing about a missing GPU.
+fn device_error(e: candle_core::Error) -> String {
+    match e {
+        candle_core::Error::WithBacktrace { inner, .. } => device_error(*inner),
+        candle_core::Error::NotCompiledWithCudaSupport => {
+            "this a4a-server was built without cuda support (build it with `--features cuda`, docs/gpu.md)".into()
+        }
+        e => e.to_string().lines().next().unwrap_or_default().to_string(),
     }
 }
 
@@ -447,5 +463,13 @@ mod tests {
         assert!(matches!(parse_device("cpu"), Ok(Device::Cpu)));
         assert!(parse_device("tpu").is_err());
         assert!(parse_device("cuda:x").is_err());
+    }
+
+    #[cfg(not(feature = "cuda"))]
+    #[test]
+    fn cuda_in_a_cpu_build_is_refused_in_one_line() {
+        let e = parse_device("cuda:0").err().map(|e| e.to_string()).unwrap_or_default();
+        assert!(e.starts_with("device \"cuda:0\": this a4a-server was built without cuda support"), "{e}");
+        assert_eq!(e.lines().count(), 1, "{e}");
     }
 }
