@@ -132,13 +132,19 @@ fn pi0_request(policy: &Pi0Policy, text: &str) -> Result<Request> {
 }
 
 /// Prompt ids and mask as the batch carries them, and the actions.
-fn pi0_outputs(policy: &Pi0Policy, text: &str) -> Result<(Vec<Vec<u32>>, Vec<Vec<bool>>, Vec<f32>)> {
+struct Pi0Run {
+    tokens: Vec<Vec<u32>>,
+    mask: Vec<Vec<bool>>,
+    actions: Vec<f32>,
+}
+
+fn pi0_outputs(policy: &Pi0Policy, text: &str) -> Result<Pi0Run> {
     let req = pi0_request(policy, text)?;
     let p = policy.prepare(&req)?;
     let inputs = policy.batch_inputs(&[&p])?;
     let tokens = inputs.tokens.to_vec2::<u32>()?;
     let (values, _) = actions(&run(policy, &req)?)?;
-    Ok((tokens, inputs.lang_mask.clone(), values))
+    Ok(Pi0Run { tokens, mask: inputs.lang_mask.clone(), actions: values })
 }
 
 #[test]
@@ -154,9 +160,9 @@ fn pi0_and_pi05_ignore_the_saved_padding_and_truncation() -> Result<()> {
             let policy = Pi0Policy::load(&copy.0, None, &Device::Cpu)?;
             for (text, want) in INSTRUCTIONS.iter().zip(&want) {
                 let got = pi0_outputs(&policy, text)?;
-                assert_eq!(got.0, want.0, "{model}, {}: prompt ids of {text:?}", saved.tag);
-                assert_eq!(got.1, want.1, "{model}, {}: prompt mask of {text:?}", saved.tag);
-                assert_eq!(got.2, want.2, "{model}, {}: actions of {text:?}", saved.tag);
+                assert_eq!(got.tokens, want.tokens, "{model}, {}: prompt ids of {text:?}", saved.tag);
+                assert_eq!(got.mask, want.mask, "{model}, {}: prompt mask of {text:?}", saved.tag);
+                assert_eq!(got.actions, want.actions, "{model}, {}: actions of {text:?}", saved.tag);
             }
         }
     }
