@@ -498,7 +498,7 @@ mod tests {
         // Rows as wide as OpenVLA's vocabulary, ties more than a reduction block apart, and a row
         // whose maximum is negative; BF16 logits compare exactly like F32 ones.
         let vocab = 32064;
-        let mut rows = vec![vec![0f32; vocab], vec![-7f32; vocab], vec![1f32; vocab]];
+        let mut rows = [vec![0f32; vocab], vec![-7f32; vocab], vec![1f32; vocab]];
         for &(row, i, v) in &[(0, 31000, 2.5f32), (0, 1025, 2.5), (0, 4097, 2.5), (1, 30000, -1.), (1, 29999, -2.)] {
             rows[row][i] = v;
         }
