@@ -432,6 +432,17 @@ impl ProprioProjector {
     pub fn proprio_dim(&self) -> usize {
         self.proprio_dim
     }
+
+    /// The projector with every parameter rounded to BF16 (and kept in its dtype). OFT's
+    /// `get_proprio_projector` moves the module to BF16 before `load_state_dict`, so the released
+    /// FP32 `.pt` tensors only ever act BF16-rounded (spec_openvla item 10).
+    pub fn rounded_to_bf16(self) -> candle_core::Result<Self> {
+        let round = |t: &Tensor| t.to_dtype(DType::BF16)?.to_dtype(t.dtype());
+        let linear = |l: &Linear| -> candle_core::Result<Linear> {
+            Ok(Linear::new(round(l.weight())?, l.bias().map(round).transpose()?))
+        };
+        Ok(ProprioProjector { fc1: linear(&self.fc1)?, fc2: linear(&self.fc2)?, proprio_dim: self.proprio_dim })
+    }
 }
 
 impl Module for ProprioProjector {
@@ -707,7 +718,13 @@ pub fn load(dir: &Path, opts: &LoadOptions, oft: bool) -> Result<OpenVla> {
     }
 
     let tokenizer_path = opts.tokenizer.clone().unwrap_or_else(|| dir.join("tokenizer.json"));
-    let tokenizer = checkpoint::read_tokenizer(&tokenizer_path)?;
+    let mut tokenizer = checkpoint::read_tokenizer(&tokenizer_path)?;
+    // `PrismaticProcessor` tokenizes with `padding=False, truncation=None`, which switches off
+    // whatever padding and truncation the file was saved with.
+    tokenizer.with_padding(None);
+    tokenizer
+        .with_truncation(None)
+        .map_err(|e| PolicyError::checkpoint(&tokenizer_path, format!("not a usable tokenizer: {e}")))?;
     let space_token = tokenizer.token_to_id(SPACE_PIECE).ok_or_else(|| {
         PolicyError::checkpoint(&tokenizer_path, format!("no {SPACE_PIECE:?} piece in the vocabulary"))
     })?;
@@ -804,9 +821,11 @@ pub fn load(dir: &Path, opts: &LoadOptions, oft: bool) -> Result<OpenVla> {
         let head =
             L1RegressionActionHead::new(hidden, read_head(&head_path)?.var_builder(dtype, &device)).map_err(at(dir))?;
         let proprio_path = one_file(dir, "proprio_projector--")?;
-        // The reference casts the projector to the model dtype before loading its F32 state dict.
-        let proprio =
-            ProprioProjector::new(hidden, read_head(&proprio_path)?.var_builder(dtype, &device)).map_err(at(dir))?;
+        // The reference casts the projector to BF16 before loading its F32 state dict, so its
+        // weights are BF16-rounded whatever the model dtype (idempotent when that is BF16).
+        let proprio = ProprioProjector::new(hidden, read_head(&proprio_path)?.var_builder(dtype, &device))
+            .and_then(ProprioProjector::rounded_to_bf16)
+            .map_err(at(dir))?;
         if head.tokens() != head.action_dim() {
             return Err(PolicyError::checkpoint(
                 &head_path,
@@ -918,6 +937,11 @@ impl OpenVla {
         let mut v = Vec::with_capacity(6 * s * s);
         self.pixel_values(img, &mut v);
         Ok(Tensor::from_vec(v, (1, 6, s, s), &self.device)?)
+    }
+
+    /// OFT's proprio projector (`None` for OpenVLA and stage one).
+    pub fn proprio_projector(&self) -> Option<&ProprioProjector> {
+        self.oft.as_ref().map(|o| &o.proprio_projector)
     }
 
     /// Whether images get the 0.9-area centre crop.
