@@ -6,6 +6,10 @@
 //! next request when the previous one returns (throughput at saturation; latencies are then
 //! service times). Bounded by `--requests` and `--duration-secs`; loopback only unless
 //! `--allow-remote`.
+//!
+//! Soak runs: `--bad-fraction` mixes in malformed, over-limit and unknown-model requests whose
+//! status codes are checked, and `--window-secs` adds a time series (latency, OK and error
+//! counts, and with `--server-pid` the server's resident memory) to the report.
 
 use std::collections::BTreeMap;
 use std::sync::Arc;
@@ -25,6 +29,12 @@ const MAX_TRACKED_US: u64 = 60_000_000;
 const HISTOGRAM_DIGITS: u8 = 3;
 /// Instruction sent with every request.
 const INSTRUCTION: &str = "pick up the red cube";
+/// Model name of the unknown-model requests.
+const UNKNOWN_MODEL: &str = "a4a-loadtest-no-such-model";
+/// Side of the over-limit image: its declared pixel count exceeds the default 16 Mi limit.
+const OVERSIZED_SIDE: u32 = 8192;
+/// Denoising steps of the over-limit requests, beyond any step limit.
+const OVERSIZED_STEPS: u32 = 1_000_000;
 
 #[derive(Parser, Debug, Clone)]
 #[command(version, about = "Open-loop gRPC load generator for a4a servers")]
@@ -80,6 +90,88 @@ struct Args {
     /// Allow a non-loopback endpoint.
     #[arg(long)]
     allow_remote: bool,
+    /// Fraction of requests that are bad (malformed state, over-limit image or step count,
+    /// unknown model, in turn); their status codes are checked.
+    #[arg(long, default_value_t = 0.0)]
+    bad_fraction: f64,
+    /// Width of the time-series windows, seconds; 0 reports no time series.
+    #[arg(long, default_value_t = 0.0)]
+    window_secs: f64,
+    /// Process id of the server, whose resident memory (VmRSS) is sampled once per window.
+    #[arg(long)]
+    server_pid: Option<u32>,
+}
+
+/// What a request is meant to test.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Kind {
+    /// A valid request.
+    Good,
+    /// State one value too long: INVALID_ARGUMENT.
+    Malformed,
+    /// An image above the pixel limit and a step count above the step limit: INVALID_ARGUMENT.
+    OverLimit,
+    /// A model the server does not have: NOT_FOUND.
+    UnknownModel,
+}
+
+impl Kind {
+    const BAD: [Kind; 3] = [Kind::Malformed, Kind::OverLimit, Kind::UnknownModel];
+
+    /// The kind of request `index` when `fraction` of them are bad, spread evenly.
+    fn of(index: usize, fraction: f64) -> Kind {
+        let bad_before = (index as f64 * fraction).floor();
+        if ((index + 1) as f64 * fraction).floor() > bad_before {
+            Kind::BAD[bad_before as usize % Kind::BAD.len()]
+        } else {
+            Kind::Good
+        }
+    }
+
+    fn expected(self) -> tonic::Code {
+        match self {
+            Kind::Good => tonic::Code::Ok,
+            Kind::Malformed | Kind::OverLimit => tonic::Code::InvalidArgument,
+            Kind::UnknownModel => tonic::Code::NotFound,
+        }
+    }
+}
+
+/// The request of each kind.
+#[derive(Clone)]
+struct Requests {
+    good: pb::PredictRequest,
+    malformed: pb::PredictRequest,
+    over_limit: pb::PredictRequest,
+    unknown_model: pb::PredictRequest,
+}
+
+impl Requests {
+    fn new(good: pb::PredictRequest) -> Self {
+        let mut malformed = good.clone();
+        if let Some(obs) = malformed.observation.as_mut() {
+            obs.state.push(0.0);
+        }
+        let mut over_limit = good.clone();
+        if let Some(image) = over_limit.observation.as_mut().and_then(|o| o.images.values_mut().next()) {
+            // Only the declared size matters: the server refuses it before reading the pixels.
+            image.width = OVERSIZED_SIDE;
+            image.height = OVERSIZED_SIDE;
+        }
+        over_limit.sampling = Some(pb::Sampling { num_steps: OVERSIZED_STEPS, ..Default::default() });
+        let mut unknown_model = good.clone();
+        unknown_model.model = UNKNOWN_MODEL.into();
+        Requests { good, malformed, over_limit, unknown_model }
+    }
+
+    fn get(&self, kind: Kind) -> &pb::PredictRequest {
+        match kind {
+            Kind::Good => &self.good,
+            Kind::Malformed => &self.malformed,
+            Kind::OverLimit => &self.over_limit,
+            Kind::UnknownModel => &self.unknown_model,
+        }
+    }
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
@@ -98,6 +190,7 @@ struct Sample {
     done: Instant,
     /// It waited for a free slot because `concurrency` requests were in flight.
     late: bool,
+    kind: Kind,
     result: Result<pb::Timing, tonic::Code>,
 }
 
@@ -154,6 +247,38 @@ struct Report {
     server_overhead_unqueued: Percentiles,
     mean_batch_size: f64,
     max_batch_size: u32,
+    /// Bad requests sent, and those answered with another code than expected (by kind, code).
+    bad: usize,
+    bad_unexpected: BTreeMap<String, usize>,
+    /// The time series, when `--window-secs` is set.
+    windows: Vec<Window>,
+}
+
+/// One time-series window, by completion time.
+#[derive(Serialize)]
+struct Window {
+    start_secs: f64,
+    end_secs: f64,
+    ok: usize,
+    /// Good requests that failed, by code.
+    errors: BTreeMap<String, usize>,
+    /// Bad requests answered with their expected code.
+    bad_expected: usize,
+    /// Bad requests answered otherwise.
+    bad_unexpected: usize,
+    /// Latency of the good requests from their intended send time.
+    p50_ms: f64,
+    p99_ms: f64,
+    /// The server's VmRSS at the end of the window, MiB.
+    server_rss_mib: Option<f64>,
+}
+
+/// Resident memory of process `pid` in MiB (`VmRSS` of `/proc/<pid>/status`).
+fn rss_mib(pid: u32) -> Option<f64> {
+    let status = std::fs::read_to_string(format!("/proc/{pid}/status")).ok()?;
+    let line = status.lines().find(|l| l.starts_with("VmRSS:"))?;
+    let kib: f64 = line.split_whitespace().nth(1)?.parse().ok()?;
+    Some(kib / 1024.0)
 }
 
 fn histogram() -> anyhow::Result<Histogram<u64>> {
@@ -259,19 +384,40 @@ async fn main() -> anyhow::Result<()> {
         Some(name) => clients[0].model_info(name).await?,
         None => clients[0].list_models().await?.into_iter().next().context("the server lists no model")?,
     };
+    if !(args.bad_fraction.is_finite() && (0.0..=1.0).contains(&args.bad_fraction)) {
+        bail!("--bad-fraction must be within 0..=1");
+    }
+    if !(args.window_secs.is_finite() && args.window_secs >= 0.0) {
+        bail!("--window-secs must be >= 0");
+    }
     let (request, image) = build_request(&args, &info)?;
+    let requests = Requests::new(request);
     let timeout = (args.timeout_ms > 0).then(|| Duration::from_millis(args.timeout_ms));
 
     let (tx, mut rx) = mpsc::unbounded_channel::<Sample>();
     let t0 = Instant::now();
     let stop_at = t0 + Duration::from_secs_f64(args.duration_secs);
+    // Entry k is the server's RSS at the end of window k.
+    let rss = Arc::new(std::sync::Mutex::new(Vec::<Option<f64>>::new()));
+    let rss_sampler = (args.window_secs > 0.0).then(|| {
+        let (window, pid, rss) = (Duration::from_secs_f64(args.window_secs), args.server_pid, Arc::clone(&rss));
+        tokio::spawn(async move {
+            let mut at = t0 + window;
+            loop {
+                tokio::time::sleep_until(at.into()).await;
+                let sample = pid.and_then(rss_mib);
+                rss.lock().unwrap_or_else(std::sync::PoisonError::into_inner).push(sample);
+                at += window;
+            }
+        })
+    });
     let sender = {
         let args = args.clone();
         tokio::spawn(async move {
             if args.rate > 0.0 {
-                open_loop(&args, clients, request, timeout, tx, t0, stop_at).await
+                open_loop(&args, clients, requests, timeout, tx, t0, stop_at).await
             } else {
-                closed_loop(&args, clients, request, timeout, tx, stop_at).await
+                closed_loop(&args, clients, requests, timeout, tx, stop_at).await
             }
         })
     };
@@ -283,7 +429,14 @@ async fn main() -> anyhow::Result<()> {
     let sent = sender.await.context("sender task")?;
     debug_assert_eq!(sent, samples.len(), "every request sent is answered or fails");
     let wall = t0.elapsed();
-    let report = summarize(&args, &info.name, image, connections, sent, samples, wall)?;
+    if let Some(task) = rss_sampler {
+        task.abort();
+        // The last, partial window ends now.
+        let last = args.server_pid.and_then(rss_mib);
+        rss.lock().unwrap_or_else(std::sync::PoisonError::into_inner).push(last);
+    }
+    let rss = std::mem::take(&mut *rss.lock().unwrap_or_else(std::sync::PoisonError::into_inner));
+    let report = summarize(&args, &info.name, image, connections, sent, samples, wall, t0, &rss)?;
     print_table(&report);
     match args.json.as_deref() {
         Some("-") => println!("{}", serde_json::to_string_pretty(&report)?),
@@ -298,7 +451,7 @@ async fn main() -> anyhow::Result<()> {
 async fn open_loop(
     args: &Args,
     clients: Vec<Client>,
-    request: pb::PredictRequest,
+    requests: Requests,
     timeout: Option<Duration>,
     tx: mpsc::UnboundedSender<Sample>,
     t0: Instant,
@@ -316,11 +469,12 @@ async fn open_loop(
         let late = permits.available_permits() == 0;
         let Ok(permit) = Arc::clone(&permits).acquire_owned().await else { break };
         let client = clients[index % clients.len()].clone();
-        let (request, tx, stream) = (request.clone(), tx.clone(), args.stream);
+        let kind = Kind::of(index, args.bad_fraction);
+        let (request, tx, stream) = (requests.get(kind).clone(), tx.clone(), args.stream);
         tokio::spawn(async move {
             let sent = Instant::now();
             let result = call(&client, request, stream, timeout).await;
-            let _ = tx.send(Sample { index, intended, sent, done: Instant::now(), late, result });
+            let _ = tx.send(Sample { index, intended, sent, done: Instant::now(), late, kind, result });
             drop(permit);
         });
         sent += 1;
@@ -332,7 +486,7 @@ async fn open_loop(
 async fn closed_loop(
     args: &Args,
     clients: Vec<Client>,
-    request: pb::PredictRequest,
+    requests: Requests,
     timeout: Option<Duration>,
     tx: mpsc::UnboundedSender<Sample>,
     stop_at: Instant,
@@ -344,7 +498,7 @@ async fn closed_loop(
     let mut workers = Vec::with_capacity(args.concurrency);
     for w in 0..args.concurrency {
         let client = clients[w % clients.len()].clone();
-        let (request, tx, stream) = (request.clone(), tx.clone(), args.stream);
+        let (requests, tx, stream, fraction) = (requests.clone(), tx.clone(), args.stream, args.bad_fraction);
         let (next, issued) = (Arc::clone(&next), Arc::clone(&issued));
         workers.push(tokio::spawn(async move {
             loop {
@@ -353,9 +507,10 @@ async fn closed_loop(
                     break;
                 }
                 issued.fetch_add(1, Ordering::Relaxed);
+                let kind = Kind::of(index, fraction);
                 let sent = Instant::now();
-                let result = call(&client, request.clone(), stream, timeout).await;
-                let _ = tx.send(Sample { index, intended: sent, sent, done: Instant::now(), late: false, result });
+                let result = call(&client, requests.get(kind).clone(), stream, timeout).await;
+                let _ = tx.send(Sample { index, intended: sent, sent, done: Instant::now(), late: false, kind, result });
             }
         }));
     }
@@ -366,6 +521,7 @@ async fn closed_loop(
     issued.load(Ordering::Relaxed)
 }
 
+#[allow(clippy::too_many_arguments)]
 fn summarize(
     args: &Args,
     model: &str,
@@ -374,6 +530,8 @@ fn summarize(
     sent: usize,
     mut samples: Vec<Sample>,
     wall: Duration,
+    t0: Instant,
+    rss: &[Option<f64>],
 ) -> anyhow::Result<Report> {
     samples.sort_by_key(|s| s.index);
     let measured: Vec<&Sample> = samples.iter().filter(|s| s.index >= args.warmup).collect();
@@ -382,8 +540,18 @@ fn summarize(
     let (mut overhead, mut own) = (histogram()?, histogram()?);
     let mut errors = BTreeMap::new();
     let (mut ok, mut late, mut batch_sum, mut max_batch) = (0usize, 0usize, 0u64, 0u32);
+    let (mut bad, mut bad_unexpected) = (0usize, BTreeMap::new());
     for s in &measured {
         late += usize::from(s.late);
+        if s.kind != Kind::Good {
+            bad += 1;
+            let code = s.result.as_ref().map_or_else(|c| *c, |_| tonic::Code::Ok);
+            if code != s.kind.expected() {
+                let key = format!("{:?}: {}", s.kind, a4a_proto::code_name(code));
+                *bad_unexpected.entry(key).or_insert(0) += 1;
+            }
+            continue;
+        }
         match &s.result {
             Ok(t) => {
                 ok += 1;
@@ -401,6 +569,7 @@ fn summarize(
             Err(code) => *errors.entry(a4a_proto::code_name(*code).to_string()).or_insert(0) += 1,
         }
     }
+    let windows = if args.window_secs > 0.0 { time_series(&measured, t0, args.window_secs, rss)? } else { Vec::new() };
     let window = match (measured.first(), measured.iter().map(|s| s.done).max()) {
         (Some(first), Some(last)) => last.duration_since(first.intended).as_secs_f64(),
         _ => 0.0,
@@ -431,7 +600,46 @@ fn summarize(
         server_overhead_unqueued: Percentiles::of(&own),
         mean_batch_size: if ok > 0 { batch_sum as f64 / ok as f64 } else { 0.0 },
         max_batch_size: max_batch,
+        bad,
+        bad_unexpected,
+        windows,
     })
+}
+
+/// Buckets the samples by completion time into windows of `width` seconds from `t0`.
+fn time_series(samples: &[&Sample], t0: Instant, width: f64, rss: &[Option<f64>]) -> anyhow::Result<Vec<Window>> {
+    let index = |s: &Sample| (s.done.duration_since(t0).as_secs_f64() / width) as usize;
+    let n = samples.iter().map(|s| index(s) + 1).max().unwrap_or(0);
+    let mut windows = Vec::with_capacity(n);
+    for k in 0..n {
+        let mut latency = histogram()?;
+        let (mut ok, mut errors, mut bad_expected, mut bad_unexpected) = (0, BTreeMap::new(), 0, 0);
+        for s in samples.iter().filter(|s| index(s) == k) {
+            let code = s.result.as_ref().map_or_else(|c| *c, |_| tonic::Code::Ok);
+            match (s.kind, code) {
+                (Kind::Good, tonic::Code::Ok) => {
+                    ok += 1;
+                    latency.record(micros(s.done.duration_since(s.intended)))?;
+                }
+                (Kind::Good, code) => *errors.entry(a4a_proto::code_name(code).to_string()).or_insert(0) += 1,
+                (kind, code) if code == kind.expected() => bad_expected += 1,
+                _ => bad_unexpected += 1,
+            }
+        }
+        let ms = |q: f64| if latency.is_empty() { 0.0 } else { latency.value_at_quantile(q) as f64 / 1e3 };
+        windows.push(Window {
+            start_secs: k as f64 * width,
+            end_secs: (k + 1) as f64 * width,
+            ok,
+            errors,
+            bad_expected,
+            bad_unexpected,
+            p50_ms: ms(0.5),
+            p99_ms: ms(0.99),
+            server_rss_mib: rss.get(k).copied().flatten(),
+        });
+    }
+    Ok(windows)
 }
 
 fn print_table(r: &Report) {
@@ -449,6 +657,11 @@ fn print_table(r: &Report) {
         let list: Vec<String> = r.errors.iter().map(|(k, v)| format!("{k} {v}")).collect();
         println!("  errors    {}", list.join(", "));
     }
+    if r.bad > 0 {
+        let wrong: Vec<String> = r.bad_unexpected.iter().map(|(k, v)| format!("{k} x{v}")).collect();
+        let wrong = if wrong.is_empty() { "none".to_string() } else { wrong.join(", ") };
+        println!("  bad       sent {} (malformed, over-limit, unknown model), unexpected codes: {wrong}", r.bad);
+    }
     println!("  batch     mean {:.2}, max {}", r.mean_batch_size, r.max_batch_size);
     println!("  {:<36} {:>9} {:>9} {:>9} {:>9}", "ms", "p50", "p90", "p99", "max");
     for (name, p) in [
@@ -461,6 +674,37 @@ fn print_table(r: &Report) {
         ("  of which not queueing", &r.server_overhead_unqueued),
     ] {
         println!("  {name:<36} {:>9.3} {:>9.3} {:>9.3} {:>9.3}", p.p50_ms, p.p90_ms, p.p99_ms, p.max_ms);
+    }
+    if r.windows.is_empty() {
+        return;
+    }
+    println!(
+        "  {:>11} {:>7} {:>7} {:>8} {:>9} {:>9} {:>9} {:>9}",
+        "window s", "ok", "errors", "bad ok", "bad wrong", "p50 ms", "p99 ms", "RSS MiB"
+    );
+    for w in &r.windows {
+        let errors: usize = w.errors.values().sum();
+        let rss = w.server_rss_mib.map_or("-".to_string(), |m| format!("{m:.1}"));
+        println!(
+            "  {:>11} {:>7} {:>7} {:>8} {:>9} {:>9.2} {:>9.2} {:>9}",
+            format!("{:.0}-{:.0}", w.start_secs, w.end_secs),
+            w.ok,
+            errors,
+            w.bad_expected,
+            w.bad_unexpected,
+            w.p50_ms,
+            w.p99_ms,
+            rss
+        );
+    }
+    let rss: Vec<f64> = r.windows.iter().filter_map(|w| w.server_rss_mib).collect();
+    if let (Some(first), Some(min), Some(max)) =
+        (rss.first(), rss.iter().copied().reduce(f64::min), rss.iter().copied().reduce(f64::max))
+    {
+        println!(
+            "  RSS       first window {first:.1} MiB, min {min:.1}, max {max:.1} ({:+.1}% of the first)",
+            (max - first) / first * 100.0
+        );
     }
 }
 
@@ -478,6 +722,23 @@ mod tests {
         for remote in ["http://10.0.0.1:50051", "http://example.invalid:80", "http://[2001:db8::1]:1"] {
             assert!(!is_loopback(remote), "{remote}");
         }
+    }
+
+    #[test]
+    fn bad_requests_are_spread_evenly_and_rotate_kinds() {
+        let kinds: Vec<Kind> = (0..100).map(|i| Kind::of(i, 0.1)).collect();
+        let bad: Vec<Kind> = kinds.iter().copied().filter(|k| *k != Kind::Good).collect();
+        assert_eq!(bad.len(), 10);
+        assert_eq!(&bad[..3], &Kind::BAD);
+        assert!(kinds[..9].iter().all(|k| *k == Kind::Good), "{kinds:?}");
+        assert!((0..50).all(|i| Kind::of(i, 0.0) == Kind::Good));
+        assert!((0..50).all(|i| Kind::of(i, 1.0) != Kind::Good));
+    }
+
+    #[test]
+    fn own_rss_is_readable() {
+        let rss = rss_mib(std::process::id()).expect("VmRSS of this process");
+        assert!(rss > 0.0);
     }
 
     #[test]

@@ -43,6 +43,11 @@ pub enum PolicyError {
     /// A broken invariant inside the crate.
     #[error("internal error: {0}")]
     Internal(String),
+    /// The forward pass stopped early because its stop condition held (see
+    /// [`crate::policy::with_stop`]): its callers left, their deadlines passed, or the server
+    /// is shutting down.
+    #[error("the forward pass was stopped before it finished")]
+    Cancelled,
 }
 
 impl PolicyError {
@@ -65,6 +70,7 @@ impl PolicyError {
             PolicyError::Tokenizer(_) => "tokenizer",
             PolicyError::Candle(_) => "tensor",
             PolicyError::Internal(_) => "internal",
+            PolicyError::Cancelled => "cancelled",
         }
     }
 }

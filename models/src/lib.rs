@@ -21,5 +21,5 @@ pub use policies::{LoadOptions, load};
 pub use policy::{
     ActionChunk, AffordanceSpec, BatchKey, CameraSpec, Event, EventSink, Family, Frame, Image, Instruction, NoEvents,
     Noise, Observation, Output, Pixels, PointQuery, PointTracks, Policy, PolicySpec, Prepared, Request, Sampling,
-    Stage,
+    Stage, StopCondition, check_stop, stop_requested, with_stop,
 };

@@ -6,7 +6,9 @@
 //! same without the network, which is what makes it the basis of every golden test.
 
 use std::any::Any;
+use std::cell::RefCell;
 use std::fmt;
+use std::sync::Arc;
 
 use crate::error::{PolicyError, Result};
 
@@ -425,6 +427,45 @@ impl EventSink for Vec<Event> {
     fn emit(&mut self, event: Event) {
         self.push(event);
     }
+}
+
+/// A condition a running forward pass polls between its steps; see [`with_stop`].
+pub type StopCondition = Arc<dyn Fn() -> bool + Send + Sync>;
+
+/// Message of the tensor error a shared block (`nn/`) raises when it stops between layers; the
+/// block's callers see a candle error, the server sees its stop condition hold.
+pub(crate) const STOPPED: &str = "stopped between layers: the stop condition holds";
+
+thread_local! {
+    static STOP: RefCell<Option<StopCondition>> = const { RefCell::new(None) };
+}
+
+/// Runs `f` (typically `Policy::forward`) with `stop` installed on this thread (call it inside
+/// `Device::with_context`, which may run its closure on a pool thread): the families'
+/// loops call [`check_stop`] between denoising steps and decoded tokens, and end with
+/// [`PolicyError::Cancelled`] once `stop` returns true. Scoped like `Device::with_context`, so
+/// that the forward signatures stay free of server concerns (deadlines, callers, shutdown).
+pub fn with_stop<R>(stop: StopCondition, f: impl FnOnce() -> R) -> R {
+    struct Restore(Option<StopCondition>);
+    impl Drop for Restore {
+        fn drop(&mut self) {
+            let previous = self.0.take();
+            STOP.with(|s| *s.borrow_mut() = previous);
+        }
+    }
+    let _restore = Restore(STOP.with(|s| s.borrow_mut().replace(stop)));
+    f()
+}
+
+/// Whether the condition installed by [`with_stop`] asks the forward pass on this thread to stop.
+pub fn stop_requested() -> bool {
+    let stop = STOP.with(|s| s.borrow().clone());
+    stop.is_some_and(|f| f())
+}
+
+/// [`PolicyError::Cancelled`] when [`stop_requested`]; a forward calls it between its steps.
+pub fn check_stop() -> Result<()> {
+    if stop_requested() { Err(PolicyError::Cancelled) } else { Ok(()) }
 }
 
 /// One loaded model of any family and stage.

@@ -53,6 +53,7 @@ impl ServeError {
                 | PolicyError::Tokenizer(_)
                 | PolicyError::Candle(_)
                 | PolicyError::Internal(_) => Code::Internal,
+                PolicyError::Cancelled => Code::Cancelled,
             },
             ServeError::UnknownModel { .. } => Code::NotFound,
             ServeError::Overloaded { .. } => Code::ResourceExhausted,

@@ -68,43 +68,62 @@ fn serve(args: ServeArgs) -> anyhow::Result<()> {
     };
     let models = a4a_server::config::load(&plan, embedded.as_ref())?;
     let runtime = tokio::runtime::Builder::new_multi_thread().enable_all().build().context("starting tokio")?;
-    runtime.block_on(async {
+    let served = runtime.block_on(async {
+        let signal = shutdown_signal();
         if !args.no_metrics {
             a4a_server::metrics::install(args.metrics_addr)?;
             tracing::info!(addr = %args.metrics_addr, "metrics");
         }
         let server = a4a_server::start(models, options).await?;
-        server.run_until(shutdown_signal()).await?;
+        server.run_until(signal).await?;
         anyhow::Ok(())
-    })?;
+    });
+    // Dropping the runtime would wait for every blocking task (a preprocessing job, the join
+    // of a model thread stuck in one kernel); the drain has already answered their callers.
+    runtime.shutdown_timeout(RUNTIME_SHUTDOWN);
     drop(embedded);
-    Ok(())
+    served
 }
 
-/// Resolves on SIGINT or SIGTERM.
-async fn shutdown_signal() {
-    let ctrl_c = async {
-        if let Err(e) = tokio::signal::ctrl_c().await {
-            tracing::error!(error = %e, "cannot listen for SIGINT");
-            std::future::pending::<()>().await;
-        }
-    };
+/// How long the runtime gets to stop its tasks after the drain (see `server.rs` for the rest of
+/// the one-second budget after the drain deadline).
+const RUNTIME_SHUTDOWN: std::time::Duration = std::time::Duration::from_millis(100);
+
+/// Resolves on SIGINT or SIGTERM. The handlers are registered when this is called (before the
+/// models warm up), not when the future is first polled, so that no early signal kills the
+/// process without a drain.
+fn shutdown_signal() -> impl std::future::Future<Output = ()> {
     #[cfg(unix)]
-    let term = async {
-        match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
-            Ok(mut s) => {
-                s.recv().await;
+    let term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate());
+    #[cfg(unix)]
+    let int = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::interrupt());
+    async move {
+        #[cfg(unix)]
+        {
+            let wait = |s: std::io::Result<tokio::signal::unix::Signal>, name: &'static str| async move {
+                match s {
+                    Ok(mut s) => {
+                        s.recv().await;
+                        tracing::info!("{name}");
+                    }
+                    Err(e) => {
+                        tracing::error!(error = %e, "cannot listen for {name}");
+                        std::future::pending::<()>().await;
+                    }
+                }
+            };
+            tokio::select! {
+                _ = wait(term, "SIGTERM") => {}
+                _ = wait(int, "SIGINT") => {}
             }
-            Err(e) => {
-                tracing::error!(error = %e, "cannot listen for SIGTERM");
+        }
+        #[cfg(not(unix))]
+        {
+            if let Err(e) = tokio::signal::ctrl_c().await {
+                tracing::error!(error = %e, "cannot listen for Ctrl-C");
                 std::future::pending::<()>().await;
             }
+            tracing::info!("Ctrl-C");
         }
-    };
-    #[cfg(not(unix))]
-    let term = std::future::pending::<()>();
-    tokio::select! {
-        _ = ctrl_c => tracing::info!("SIGINT"),
-        _ = term => tracing::info!("SIGTERM"),
     }
 }

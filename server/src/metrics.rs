@@ -30,6 +30,11 @@ pub const JOBS_DROPPED: &str = "a4a_jobs_dropped";
 pub const MODEL_READY: &str = "a4a_model_ready";
 /// Duration of the warm-up forward, by `model`.
 pub const WARMUP_DURATION: &str = "a4a_warmup_duration_seconds";
+/// Outputs refused because they held NaN or infinity, by `model` (rendered with `_total`).
+pub const NONFINITE_OUTPUTS: &str = "a4a_nonfinite_outputs";
+/// Forward passes stopped before they finished (callers gone, deadlines or the drain deadline
+/// passed), by `model` (rendered with `_total`).
+pub const FORWARDS_STOPPED: &str = "a4a_forwards_stopped";
 
 /// Latency buckets, seconds: 100 µs to 60 s.
 const LATENCY_BUCKETS: &[f64] = &[
@@ -76,6 +81,8 @@ fn describe() {
     describe_counter!(JOBS_DROPPED, "Jobs dropped before running (cancelled, deadline_exceeded).");
     describe_gauge!(MODEL_READY, "1 once the model has warmed up and serves.");
     describe_gauge!(WARMUP_DURATION, Unit::Seconds, "Duration of the warm-up forward.");
+    describe_counter!(NONFINITE_OUTPUTS, "Outputs refused with INTERNAL because they held NaN or infinity.");
+    describe_counter!(FORWARDS_STOPPED, "Forward passes stopped early: callers gone, deadlines or the drain deadline passed.");
 }
 
 /// Records a duration in seconds on histogram `name` for `model`.

@@ -1,9 +1,12 @@
 //! Assembles the gRPC server (policy service, health, reflection v1 + v1alpha), runs it on a
 //! bound listener and shuts it down gracefully.
 //!
-//! Shutdown: stop admitting (new calls get UNAVAILABLE, health turns NOT_SERVING), tell tonic
-//! to stop accepting and let connections finish, wait up to the drain deadline, then cancel
-//! open streams, and finally let the model threads finish what is queued.
+//! Shutdown: stop admitting at once (new calls get UNAVAILABLE, health turns NOT_SERVING,
+//! warm-ups stop), tell tonic to stop accepting and let in-flight calls finish until the drain
+//! deadline; at the deadline abort the models (running forwards stop at their next step,
+//! queued jobs are answered UNAVAILABLE) and cancel open streams. Everything after the
+//! deadline is bounded by [`AFTER_DEADLINE`], so the process exits within the drain timeout
+//! plus one second.
 
 use std::net::SocketAddr;
 use std::sync::Arc;
@@ -25,10 +28,14 @@ use crate::registry::{ModelSpec, Registry};
 use crate::service::PolicyApi;
 use crate::worker::ModelState;
 
-/// Grace period after the drain deadline for cancelled streams to send their status.
-const CANCEL_GRACE: Duration = Duration::from_secs(1);
-/// Longest the shutdown waits for model threads to finish their queued work.
-const WORKER_JOIN_TIMEOUT: Duration = Duration::from_secs(30);
+/// Grace period after the drain deadline for stopped calls and streams to send their status.
+const CANCEL_GRACE: Duration = Duration::from_millis(400);
+/// Longest the shutdown waits for model threads once they are aborted (a forward stops at its
+/// next step; one stuck inside a single kernel is left behind).
+const WORKER_JOIN_TIMEOUT: Duration = Duration::from_millis(300);
+/// Upper bound on the shutdown's work after the drain deadline, leaving room within one second
+/// for the runtime to stop.
+pub const AFTER_DEADLINE: Duration = CANCEL_GRACE.saturating_add(WORKER_JOIN_TIMEOUT);
 
 /// Server-wide settings.
 #[derive(Debug, Clone)]
@@ -239,7 +246,10 @@ impl RunningServer {
             Ok(Ok(r)) => result = r.map_err(ServerError::from),
             Ok(Err(e)) => tracing::error!(error = %e, "the transport task failed"),
             Err(_) => {
-                tracing::warn!("drain deadline passed; cancelling open streams");
+                tracing::warn!("drain deadline passed; stopping running forwards and cancelling open streams");
+                for m in self.registry.models() {
+                    m.queue.abort();
+                }
                 self.cancel_streams.cancel();
                 if tokio::time::timeout(CANCEL_GRACE, &mut self.serve).await.is_err() {
                     tracing::warn!("connections still open after the grace period; closing them");
@@ -247,15 +257,17 @@ impl RunningServer {
                 }
             }
         }
-        let _ = (&mut self.health_task).await;
+        self.health_task.abort();
         self.stop_models().await;
         tracing::info!("stopped");
         result
     }
 
+    /// Aborts every model (no caller is left once the transport has stopped) and waits briefly
+    /// for their threads.
     async fn stop_models(&mut self) {
         for m in self.registry.models() {
-            m.queue.close();
+            m.queue.abort();
         }
         let workers = std::mem::take(&mut self.workers);
         let join = tokio::task::spawn_blocking(move || {

@@ -5,7 +5,7 @@ use std::pin::Pin;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
-use a4a_models::{Output, PointQuery, Prepared, Request, Stage};
+use a4a_models::{Output, PointQuery, PolicyError, Prepared, Request, Stage};
 use a4a_proto::v1 as pb;
 use a4a_proto::v1::policy_service_server::PolicyService;
 use tokio::sync::{Semaphore, mpsc, oneshot};
@@ -23,6 +23,8 @@ use crate::worker::{Finished, Job, JobEvent, Reply, RunStats};
 
 /// Messages buffered per stream between its task and the transport.
 const STREAM_BUFFER: usize = 16;
+/// How close to its deadline a dropped call counts as DEADLINE_EXCEEDED rather than CANCELLED.
+const DEADLINE_SLACK: Duration = Duration::from_millis(20);
 /// Metric label of requests for a model that does not exist (keeps label values bounded).
 const UNKNOWN_MODEL_LABEL: &str = "unknown";
 
@@ -58,12 +60,15 @@ impl PolicyApi {
     }
 }
 
-/// Per-call bookkeeping: the metric labels and the receive time.
+/// Per-call bookkeeping: the metric labels and the receive time. Every call is counted in
+/// `a4a_requests_total` exactly once: with its final code, or on drop (tonic drops a handler
+/// whose caller left or whose `grpc-timeout` fired) as DEADLINE_EXCEEDED or CANCELLED.
 struct Call {
     rpc: &'static str,
     model: Option<String>,
     received: Instant,
     deadline: Option<Instant>,
+    recorded: bool,
 }
 
 impl Call {
@@ -75,10 +80,13 @@ impl Call {
             .and_then(|v| v.to_str().ok())
             .and_then(api::parse_grpc_timeout)
             .and_then(|d| received.checked_add(d));
-        Call { rpc, model: None, received, deadline }
+        Call { rpc, model: None, received, deadline, recorded: false }
     }
 
-    fn record(&self, code: Code) {
+    fn record(&mut self, code: Code) {
+        if std::mem::replace(&mut self.recorded, true) {
+            return;
+        }
         let model = self.model.clone().unwrap_or_else(|| UNKNOWN_MODEL_LABEL.into());
         ::metrics::counter!(metrics::REQUESTS, "model" => model.clone(), "rpc" => self.rpc, "code" => a4a_proto::code_name(code))
             .increment(1);
@@ -86,7 +94,7 @@ impl Call {
             .record(self.received.elapsed().as_secs_f64());
     }
 
-    fn finish<T>(self, result: Result<T, ServeError>) -> Result<T, Status> {
+    fn finish<T>(mut self, result: Result<T, ServeError>) -> Result<T, Status> {
         match result {
             Ok(v) => {
                 self.record(Code::Ok);
@@ -99,6 +107,17 @@ impl Call {
                 }
                 Err(e.into())
             }
+        }
+    }
+}
+
+impl Drop for Call {
+    fn drop(&mut self) {
+        if !self.recorded {
+            // tonic's transport times the same `grpc-timeout` from a moment before the
+            // handler started, so it may drop the call just short of `deadline`.
+            let expired = self.deadline.is_some_and(|d| d <= Instant::now() + DEADLINE_SLACK);
+            self.record(if expired { Code::DeadlineExceeded } else { Code::Cancelled });
         }
     }
 }
@@ -365,7 +384,7 @@ impl StreamRelay {
         }
     }
 
-    async fn run(self, mut events: mpsc::UnboundedReceiver<JobEvent>) {
+    async fn run(mut self, mut events: mpsc::UnboundedReceiver<JobEvent>) {
         let deadline = self.call.deadline;
         let sleep = async {
             match deadline {
@@ -461,7 +480,7 @@ impl StreamRelay {
                 msg.timing = Some(timing(&self.call, self.preprocess, &finished.stats, postprocess));
             }
             if self.out.send(Ok(msg)).await.is_err() {
-                return Ok(());
+                return Err(ServeError::Policy(PolicyError::Cancelled));
             }
         }
         Ok(())

@@ -3,6 +3,7 @@
 //! its reply channel. Candle never runs on a tokio thread.
 
 use std::panic::AssertUnwindSafe;
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Condvar, Mutex, MutexGuard, PoisonError};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
@@ -22,6 +23,8 @@ use crate::metrics;
 const WARMUP_SEED: u64 = 0;
 /// Instruction of the warm-up request, for models that need one.
 const WARMUP_INSTRUCTION: &str = "warm up";
+/// What callers hear when the drain deadline cuts their request short.
+const SHUTDOWN_REASON: &str = "the server is shutting down and its drain deadline has passed";
 
 /// Where a model is in its life.
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -155,6 +158,8 @@ pub struct ModelQueue {
     model: String,
     state: Mutex<BatchQueue<Job>>,
     changed: Condvar,
+    /// Set at the drain deadline: running forwards stop, queued jobs are refused.
+    aborted: AtomicBool,
 }
 
 impl ModelQueue {
@@ -164,6 +169,7 @@ impl ModelQueue {
             model: model.into(),
             state: Mutex::new(BatchQueue::new(limits)),
             changed: Condvar::new(),
+            aborted: AtomicBool::new(false),
         })
     }
 
@@ -212,11 +218,38 @@ impl ModelQueue {
         self.changed.notify_all();
     }
 
-    /// Blocks until a batch is ready; `None` once the queue is closed and empty.
+    /// Stops at once (the drain deadline): closes the queue, answers what is queued with
+    /// UNAVAILABLE, and makes the running forward (or warm-up) stop at its next check.
+    pub fn abort(&self) {
+        self.aborted.store(true, Ordering::SeqCst);
+        self.close();
+    }
+
+    /// Whether [`ModelQueue::abort`] was called.
+    pub fn is_aborted(&self) -> bool {
+        self.aborted.load(Ordering::SeqCst)
+    }
+
+    fn is_closed(&self) -> bool {
+        self.lock().is_closed()
+    }
+
+    /// Blocks until a batch is ready; `None` once the queue is closed and empty, or aborted.
     fn next_batch(&self) -> Option<Vec<Job>> {
         let mut q = self.lock();
         loop {
             let now = Instant::now();
+            if self.is_aborted() {
+                // A closed queue hands out every queued job without waiting.
+                q.prune(now);
+                while let Next::Batch(batch) = q.next(now) {
+                    for job in batch {
+                        job.reply.finish(Err(ServeError::Unavailable(SHUTDOWN_REASON.into())));
+                    }
+                }
+                self.record_depth(&q);
+                return None;
+            }
             for (job, reason) in q.prune(now) {
                 ::metrics::counter!(metrics::JOBS_DROPPED, "model" => self.model.clone(), "reason" => reason.as_str())
                     .increment(1);
@@ -251,6 +284,12 @@ impl Reservation {
     /// Queues the job in the reserved slot and wakes the model thread.
     pub fn submit(mut self, job: Job) {
         if let Some(queue) = self.queue.take() {
+            if queue.is_aborted() {
+                // The model thread has stopped taking jobs; answer now rather than never.
+                queue.release_one();
+                job.reply.finish(Err(ServeError::Unavailable(SHUTDOWN_REASON.into())));
+                return;
+            }
             let mut q = queue.lock();
             q.push_reserved(job);
             queue.record_depth(&q);
@@ -263,13 +302,19 @@ impl Reservation {
 impl Drop for Reservation {
     fn drop(&mut self) {
         if let Some(queue) = self.queue.take() {
-            let mut q = queue.lock();
-            q.release();
-            queue.record_depth(&q);
-            drop(q);
-            // A draining model thread may be waiting for this reservation to resolve.
-            queue.changed.notify_one();
+            queue.release_one();
         }
+    }
+}
+
+impl ModelQueue {
+    fn release_one(&self) {
+        let mut q = self.lock();
+        q.release();
+        self.record_depth(&q);
+        drop(q);
+        // A draining model thread may be waiting for this reservation to resolve.
+        self.changed.notify_one();
     }
 }
 
@@ -301,6 +346,10 @@ impl Worker {
                 ::metrics::gauge!(metrics::MODEL_READY, "model" => self.name.clone()).set(1.0);
                 self.state.send_replace(ModelState::Ready);
             }
+            Err(_) if self.queue.is_closed() => {
+                tracing::info!(model = %self.name, "warm-up stopped: the server is shutting down");
+                self.state.send_replace(ModelState::Failed("the server shut down during warm-up".into()));
+            }
             Err(e) => {
                 tracing::error!(model = %self.name, error = %e, "warm-up forward failed; the model will not serve");
                 self.state.send_replace(ModelState::Failed(format!("warm-up forward failed: {e}")));
@@ -318,16 +367,30 @@ impl Worker {
         let request = warmup_request(self.policy.as_ref());
         let t0 = Instant::now();
         let prepared = self.policy.prepare(&request)?;
-        let outputs = self.forward(&[&prepared], &mut NoEvents)?;
+        // Nobody waits for a warm-up: it stops as soon as the drain begins.
+        let queue = Arc::clone(&self.queue);
+        let stop: a4a_models::StopCondition = Arc::new(move || queue.is_aborted() || queue.is_closed());
+        let outputs = self.forward(&[&prepared], &mut NoEvents, stop)?;
         if outputs.len() != 1 {
             return Err(ServeError::Internal(format!("{} outputs for a batch of 1", outputs.len())));
+        }
+        if let Some(what) = outputs.first().and_then(non_finite) {
+            return Err(ServeError::Internal(format!("the warm-up request gave {what}")));
         }
         Ok(t0.elapsed())
     }
 
-    fn forward(&self, batch: &[&Prepared], events: &mut (dyn EventSink + Send)) -> Result<Vec<Output>, ServeError> {
+    fn forward(
+        &self,
+        batch: &[&Prepared],
+        events: &mut (dyn EventSink + Send),
+        stop: a4a_models::StopCondition,
+    ) -> Result<Vec<Output>, ServeError> {
         let policy = self.policy.as_ref();
-        let run = AssertUnwindSafe(|| self.device.with_context(|| policy.forward(batch, events)));
+        // `with_context` runs the forward on candle's pool thread, where the stop must be.
+        let run = AssertUnwindSafe(|| {
+            self.device.with_context(move || a4a_models::with_stop(stop, || policy.forward(batch, events)))
+        });
         match std::panic::catch_unwind(run) {
             Ok(result) => Ok(result?),
             Err(panic) => {
@@ -348,15 +411,47 @@ impl Worker {
         for job in &jobs {
             metrics::observe(metrics::QUEUE_DURATION, &self.name, started.duration_since(job.enqueued));
         }
+        // The stop condition shares the jobs with the router for the length of the forward.
+        let jobs = Arc::new(jobs);
+        let stop: a4a_models::StopCondition = {
+            let (jobs, queue) = (Arc::clone(&jobs), Arc::clone(&self.queue));
+            Arc::new(move || batch_should_stop(&jobs, &queue))
+        };
         let prepared: Vec<&Prepared> = jobs.iter().map(|j| &j.prepared).collect();
-        let mut router = EventRouter { jobs: &jobs, sent: vec![0; batch_size] };
-        let result = self.forward(&prepared, &mut router);
-        let sent = router.sent;
+        let mut router = EventRouter { model: &self.name, jobs: &jobs, sent: vec![0; batch_size], poisoned: vec![false; batch_size] };
+        let result = self.forward(&prepared, &mut router, stop);
+        let (sent, poisoned) = (router.sent, router.poisoned);
+        drop(prepared);
         let inference = started.elapsed();
         metrics::observe(metrics::INFERENCE_DURATION, &self.name, inference);
+        let Ok(jobs) = Arc::try_unwrap(jobs) else {
+            // Unreachable: `with_stop` dropped the only other handle. The callers hear that
+            // the model thread dropped their jobs.
+            tracing::error!(model = %self.name, "a batch's jobs are still shared after its forward");
+            return;
+        };
         match result {
+            Err(e) if matches!(e, ServeError::Policy(PolicyError::Cancelled)) || batch_should_stop(&jobs, &self.queue) => {
+                tracing::info!(model = %self.name, batch_size, "forward stopped: its callers left, their deadlines passed, or the drain deadline did");
+                ::metrics::counter!(metrics::FORWARDS_STOPPED, "model" => self.name.clone()).increment(1);
+                let now = Instant::now();
+                for job in jobs {
+                    let error = if self.queue.is_aborted() {
+                        ServeError::Unavailable(SHUTDOWN_REASON.into())
+                    } else if job.deadline.is_some_and(|d| d <= now) {
+                        ServeError::DeadlineExceeded { waited_ms: now.duration_since(job.received).as_millis() as u64 }
+                    } else {
+                        ServeError::Policy(PolicyError::Cancelled)
+                    };
+                    job.reply.finish(Err(error));
+                }
+            }
             Ok(outputs) if outputs.len() == batch_size => {
-                for ((job, output), steps_sent) in jobs.into_iter().zip(outputs).zip(sent) {
+                for (((job, output), steps_sent), poisoned) in jobs.into_iter().zip(outputs).zip(sent).zip(poisoned) {
+                    if let Some(what) = non_finite(&output).or(poisoned.then_some("non-finite streamed values")) {
+                        job.reply.finish(Err(self.non_finite_error(what)));
+                        continue;
+                    }
                     let queue = started.duration_since(job.enqueued);
                     let stats = RunStats { queue, inference, batch_size, steps_sent };
                     job.reply.finish(Ok(Finished { output, stats }));
@@ -379,6 +474,34 @@ impl Worker {
     }
 }
 
+impl Worker {
+    /// Logs and counts a non-finite output; its caller gets INTERNAL instead of the values.
+    fn non_finite_error(&self, what: &str) -> ServeError {
+        tracing::error!(model = %self.name, what, "the model produced non-finite values; answering INTERNAL");
+        ::metrics::counter!(metrics::NONFINITE_OUTPUTS, "model" => self.name.clone()).increment(1);
+        ServeError::Internal(format!("model {:?} produced non-finite values ({what})", self.name))
+    }
+}
+
+/// Whether a running batch should stop: the drain deadline has passed, or no caller of the
+/// batch still waits (each left or saw its deadline pass).
+fn batch_should_stop(jobs: &[Job], queue: &ModelQueue) -> bool {
+    if queue.is_aborted() {
+        return true;
+    }
+    let now = Instant::now();
+    jobs.iter().all(|j| j.reply.is_closed() || j.deadline.is_some_and(|d| d <= now))
+}
+
+/// Describes the first NaN or infinity of an output, if any.
+fn non_finite(output: &Output) -> Option<&'static str> {
+    let (values, what): (&[f32], &'static str) = match output {
+        Output::Actions(chunk) => (&chunk.values, "action chunk"),
+        Output::Tracks(tracks) => (&tracks.xyz, "point tracks"),
+    };
+    values.iter().any(|v| !v.is_finite()).then_some(what)
+}
+
 /// One copy of a batch's error per job (errors are not `Clone`: candle errors carry sources).
 fn duplicate(e: &ServeError) -> ServeError {
     match e {
@@ -393,8 +516,12 @@ fn duplicate(e: &ServeError) -> ServeError {
 
 /// Sends each batch item's events to that job's stream as they happen.
 struct EventRouter<'a> {
+    model: &'a str,
     jobs: &'a [Job],
     sent: Vec<usize>,
+    /// Items that emitted a non-finite value: nothing more of theirs is streamed, and their
+    /// result becomes INTERNAL.
+    poisoned: Vec<bool>,
 }
 
 impl EventSink for EventRouter<'_> {
@@ -404,6 +531,17 @@ impl EventSink for EventRouter<'_> {
             Event::Step { item, .. } | Event::Token { item, .. } => *item,
         };
         let Some(Job { reply: Reply::Stream(tx), .. }) = self.jobs.get(item) else { return };
+        let finite = match &event {
+            Event::Step { action, .. } => action.iter().all(|v| v.is_finite()),
+            Event::Token { value, .. } => value.is_finite(),
+        };
+        if !finite && !self.poisoned[item] {
+            tracing::warn!(model = %self.model, item, "a streamed value is not finite; the stream stops");
+        }
+        if !finite || self.poisoned[item] {
+            self.poisoned[item] = true;
+            return;
+        }
         let ev = match event {
             Event::Step { index, action, tokens, .. } => {
                 self.sent[item] = self.sent[item].max(index + 1);

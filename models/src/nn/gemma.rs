@@ -259,6 +259,9 @@ impl Gemma {
         let mut xs = xs.clone();
         let mut kvs = Vec::with_capacity(self.layers.len());
         for (i, layer) in self.layers.iter().enumerate() {
+            if crate::policy::stop_requested() {
+                candle_core::bail!("{}", crate::policy::STOPPED);
+            }
             let (ys, kv) = layer.forward(&xs, cond, cos_sin, mask, prefix.map(|p| &p[i]))?;
             xs = ys;
             kvs.push(kv);
@@ -272,6 +275,9 @@ impl Gemma {
         let mut xs = xs.clone();
         let mut kvs = Vec::with_capacity(self.layers.len());
         for (i, layer) in self.layers.iter().enumerate() {
+            if crate::policy::stop_requested() {
+                candle_core::bail!("{}", crate::policy::STOPPED);
+            }
             if i + 1 == self.layers.len() {
                 let (h, _) = layer.input_layernorm.forward(&xs, None)?;
                 kvs.push(layer.self_attn.kv(&h, cos_sin)?);

@@ -415,6 +415,9 @@ impl Llama {
         let mask = layout.mask(seq_len, dev)?;
         let mut xs = xs.clone();
         for (i, layer) in self.layers.iter().enumerate() {
+            if crate::policy::stop_requested() {
+                candle_core::bail!("{}", crate::policy::STOPPED);
+            }
             let layer_cache = cache.as_mut().and_then(|c| c.layers.get_mut(i));
             xs = layer.forward(&xs, &cos_sin, mask.as_ref(), layer_cache)?;
         }

@@ -1129,6 +1129,9 @@ impl OctoModel {
         let max = self.cfg.head.max_action;
         let mut x = noise.i((.., 0))?.contiguous()?;
         for i in 0..steps {
+            if crate::policy::stop_requested() {
+                candle_core::bail!("{}", crate::policy::STOPPED);
+            }
             let t = steps - 1 - i;
             let eps = self.score.forward(emb, &x, t)?;
             let alpha_1 = 1.0 / alphas[t].sqrt();

@@ -156,6 +156,7 @@ impl Normalizer {
                     format!("{key}: `{sa}` has {} values, `{sb}` {}", a.len(), b.len()),
                 ));
             }
+            check_stats(&dir.join(state_file), key, mode, (sa, a), (sb, b))?;
             features.insert(key.clone(), FeatureStats { mode, a: a.clone(), b: b.clone() });
         }
         Ok(Normalizer { eps: cfg.eps.unwrap_or(DEFAULT_EPS), features })
@@ -209,6 +210,28 @@ impl Normalizer {
         }
         Ok(())
     }
+}
+
+/// Refuses statistics that would turn every request into NaN or a mirrored range: non-finite
+/// values, a negative std, a lower bound above its upper bound. Errors name the file and key.
+fn check_stats(path: &Path, key: &str, mode: NormMode, a: (&str, &[f32]), b: (&str, &[f32])) -> Result<()> {
+    for (stat, values) in [a, b] {
+        if let Some(i) = values.iter().position(|v| !v.is_finite()) {
+            return Err(PolicyError::checkpoint(path, format!("{key}.{stat}[{i}] is {}, not finite", values[i])));
+        }
+    }
+    let ((sa, lo), (sb, hi)) = (a, b);
+    if mode == NormMode::MeanStd {
+        if let Some(i) = hi.iter().position(|&v| v < 0.0) {
+            return Err(PolicyError::checkpoint(path, format!("{key}.{sb}[{i}] is {}, a negative std", hi[i])));
+        }
+    } else if let Some(i) = lo.iter().zip(hi).position(|(l, h)| l > h) {
+        return Err(PolicyError::checkpoint(
+            path,
+            format!("{key}.{sa}[{i}] = {} is above {key}.{sb}[{i}] = {}", lo[i], hi[i]),
+        ));
+    }
+    Ok(())
 }
 
 /// `hi - lo`, or `eps` where they are equal.

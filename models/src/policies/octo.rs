@@ -188,6 +188,18 @@ impl ActionStats {
         {
             return Err(format!("lengths differ (mean {}, std {}, mask {})", mean.len(), std.len(), mask.len()));
         }
+        // JSON cannot hold NaN, but values beyond f32 become infinities here.
+        for (k, values) in [("mean", &mean), ("std", &std), ("p01", &p01), ("p99", &p99)] {
+            if let Some(i) = values.iter().position(|v| !v.is_finite()) {
+                return Err(format!("{k}[{i}]: {} is not finite in float32", values[i]));
+            }
+        }
+        if let Some(i) = std.iter().position(|&s| s < 0.0) {
+            return Err(format!("std[{i}]: {} is negative", std[i]));
+        }
+        if let Some(i) = p01.iter().zip(&p99).position(|(lo, hi)| lo > hi) {
+            return Err(format!("p01[{i}]: {} is above p99[{i}] = {}", p01[i], p99[i]));
+        }
         Ok(ActionStats { mean, std, p01, p99, mask })
     }
 
@@ -646,6 +658,7 @@ impl OctoPolicy {
             })
             .collect();
         let keep = Tensor::from_vec(keep, (b_sz, a), dev)?;
+        crate::policy::check_stop()?;
         let actions = self.model.denoise(&emb, &noise, &keep, steps)?;
         let eps = self.model.score(&emb, &noise.i((.., 0))?.contiguous()?, steps - 1)?;
         let normalized = actions.to_dtype(DType::F32)?.to_vec2::<f32>()?;

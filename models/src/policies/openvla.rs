@@ -172,6 +172,21 @@ impl Stats {
         if n == 0 || lens.iter().flatten().any(|&l| l != n) {
             return Err(format!("{what}: q01/q99/min/max/mask lengths differ or are empty"));
         }
+        // Bounds that are not finite, or a lower above its upper one, un-normalise to NaN or to
+        // a mirrored range.
+        let pairs = [("q01", "q99", Some(&self.q01), Some(&self.q99)), ("min", "max", self.min.as_ref(), self.max.as_ref())];
+        for (lo_name, hi_name, lo, hi) in pairs {
+            for (name, values) in [(lo_name, lo), (hi_name, hi)] {
+                if let Some((i, v)) = values.into_iter().flatten().enumerate().find(|(_, v)| !v.is_finite()) {
+                    return Err(format!("{what}.{name}[{i}] is {v}, not finite"));
+                }
+            }
+            if let (Some(lo), Some(hi)) = (lo, hi)
+                && let Some(i) = lo.iter().zip(hi).position(|(l, h)| l > h)
+            {
+                return Err(format!("{what}.{lo_name}[{i}] = {} is above {what}.{hi_name}[{i}] = {}", lo[i], hi[i]));
+            }
+        }
         Ok(())
     }
 
@@ -986,6 +1001,7 @@ impl OpenVla {
         let mut layout = SeqLayout { pad_left: pad, offset: 0, kind: AttentionKind::Causal };
         let mut hidden = llm.forward(xs, &layout, Some(&mut cache))?;
         for i in 0..n {
+            crate::policy::check_stop()?;
             let logits = llm.logits(&llama::last_position(&hidden)?)?;
             let next = llama::argmax_rows(&logits)?;
             step(i, &next)?;

@@ -659,6 +659,7 @@ impl Pi0Model {
         let dt = -1.0 / num_steps as f64;
         let mut x_t = noise.clone();
         for step in 0..num_steps {
+            crate::policy::check_stop()?;
             // The reference rounds t to F32 before the embedding widens it again.
             let t = (1.0 + step as f64 * dt) as f32;
             let v = self.velocity(cache, &x_t, t, state)?;
