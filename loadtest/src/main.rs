@@ -510,7 +510,8 @@ async fn closed_loop(
                 let kind = Kind::of(index, fraction);
                 let sent = Instant::now();
                 let result = call(&client, requests.get(kind).clone(), stream, timeout).await;
-                let _ = tx.send(Sample { index, intended: sent, sent, done: Instant::now(), late: false, kind, result });
+                let _ =
+                    tx.send(Sample { index, intended: sent, sent, done: Instant::now(), late: false, kind, result });
             }
         }));
     }

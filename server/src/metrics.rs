@@ -82,7 +82,10 @@ fn describe() {
     describe_gauge!(MODEL_READY, "1 once the model has warmed up and serves.");
     describe_gauge!(WARMUP_DURATION, Unit::Seconds, "Duration of the warm-up forward.");
     describe_counter!(NONFINITE_OUTPUTS, "Outputs refused with INTERNAL because they held NaN or infinity.");
-    describe_counter!(FORWARDS_STOPPED, "Forward passes stopped early: callers gone, deadlines or the drain deadline passed.");
+    describe_counter!(
+        FORWARDS_STOPPED,
+        "Forward passes stopped early: callers gone, deadlines or the drain deadline passed."
+    );
 }
 
 /// Records a duration in seconds on histogram `name` for `model`.

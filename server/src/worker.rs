@@ -418,7 +418,12 @@ impl Worker {
             Arc::new(move || batch_should_stop(&jobs, &queue))
         };
         let prepared: Vec<&Prepared> = jobs.iter().map(|j| &j.prepared).collect();
-        let mut router = EventRouter { model: &self.name, jobs: &jobs, sent: vec![0; batch_size], poisoned: vec![false; batch_size] };
+        let mut router = EventRouter {
+            model: &self.name,
+            jobs: &jobs,
+            sent: vec![0; batch_size],
+            poisoned: vec![false; batch_size],
+        };
         let result = self.forward(&prepared, &mut router, stop);
         let (sent, poisoned) = (router.sent, router.poisoned);
         drop(prepared);
@@ -431,7 +436,9 @@ impl Worker {
             return;
         };
         match result {
-            Err(e) if matches!(e, ServeError::Policy(PolicyError::Cancelled)) || batch_should_stop(&jobs, &self.queue) => {
+            Err(e)
+                if matches!(e, ServeError::Policy(PolicyError::Cancelled)) || batch_should_stop(&jobs, &self.queue) =>
+            {
                 tracing::info!(model = %self.name, batch_size, "forward stopped: its callers left, their deadlines passed, or the drain deadline did");
                 ::metrics::counter!(metrics::FORWARDS_STOPPED, "model" => self.name.clone()).increment(1);
                 let now = Instant::now();

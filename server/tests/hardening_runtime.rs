@@ -324,7 +324,8 @@ async fn sigterm_during_long_forwards_exits_within_the_drain_timeout() {
     let (mut child, addr) = tokio::task::spawn_blocking(|| spawn_server(&[])).await.unwrap();
     wait_ready(addr, "pi0_tiny").await;
     let client = a4a_client::Client::connect(format!("http://{addr}")).await.unwrap();
-    let long = PredictOptions { num_steps: Some(a4a_models::policy::MAX_NUM_STEPS as u32), ..PredictOptions::seeded(5) };
+    let long =
+        PredictOptions { num_steps: Some(a4a_models::policy::MAX_NUM_STEPS as u32), ..PredictOptions::seeded(5) };
     let calls: Vec<_> = (0..3)
         .map(|_| {
             let (client, long) = (client.clone(), long.clone());

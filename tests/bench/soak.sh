@@ -6,6 +6,8 @@
 # The server is pinned to CPU 0 with RAYON_NUM_THREADS=1, the load generator to CPU 1 (when the
 # machine has two CPUs or more). JSON reports go to bench-data/soak/ (git-ignored). Loopback only.
 # Usage: tests/bench/soak.sh [DURATION_SECS] [BAD_FRACTION]
+# A4A_SOAK_PROFILE=dev uses the dev profile (dependencies optimised, workspace crates at
+# opt-level 1) where a release build is not at hand; the report names the profile.
 set -euo pipefail
 here="$(cd "$(dirname "$0")" && pwd)"
 root="$(cd "$here/../.." && pwd)"
@@ -17,9 +19,11 @@ mkdir -p "$out"
 python=/root/.pyenv/versions/3.12.1/bin/python3.12
 [ -x "$python" ] || python=python3
 
-cargo build --release --locked --quiet -p a4a-server -p a4a-loadtest
-server_bin="${CARGO_TARGET_DIR:-target}/release/a4a-server"
-loadtest_bin="${CARGO_TARGET_DIR:-target}/release/a4a-loadtest"
+profile="${A4A_SOAK_PROFILE:-release}"
+cargo build --profile "$profile" --locked --quiet -p a4a-server -p a4a-loadtest
+dir="$profile"; [ "$profile" = dev ] && dir=debug
+server_bin="${CARGO_TARGET_DIR:-target}/$dir/a4a-server"
+loadtest_bin="${CARGO_TARGET_DIR:-target}/$dir/a4a-loadtest"
 if [ "$(nproc)" -ge 2 ]; then pin_server=(taskset -c 0); pin_load=(taskset -c 1); else pin_server=(); pin_load=(); fi
 
 free_port() { "$python" -c 'import socket; s = socket.socket(); s.bind(("127.0.0.1", 0)); print(s.getsockname()[1])'; }
@@ -37,6 +41,7 @@ for _ in $(seq 120); do
   sleep 0.5
 done
 
+echo "profile: $profile"
 echo "cpu: $(grep -m1 'model name' /proc/cpuinfo | cut -d: -f2- | sed 's/^ //'), $(nproc) CPUs"
 echo "uptime before: $(uptime)"
 # Capacity: one closed-loop client (the model thread is the bottleneck at batch 1).

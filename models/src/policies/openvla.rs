@@ -174,7 +174,8 @@ impl Stats {
         }
         // Bounds that are not finite, or a lower above its upper one, un-normalise to NaN or to
         // a mirrored range.
-        let pairs = [("q01", "q99", Some(&self.q01), Some(&self.q99)), ("min", "max", self.min.as_ref(), self.max.as_ref())];
+        let pairs =
+            [("q01", "q99", Some(&self.q01), Some(&self.q99)), ("min", "max", self.min.as_ref(), self.max.as_ref())];
         for (lo_name, hi_name, lo, hi) in pairs {
             for (name, values) in [(lo_name, lo), (hi_name, hi)] {
                 if let Some((i, v)) = values.into_iter().flatten().enumerate().find(|(_, v)| !v.is_finite()) {
