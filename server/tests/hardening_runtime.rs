@@ -371,3 +371,68 @@ async fn sigterm_during_a_long_warm_up_exits_within_the_drain_timeout() {
     assert!(status.success(), "exit status {status}\n{log}");
     assert!(took < DRAIN + EXIT_SLACK, "exited {took:?} after SIGTERM, drain timeout {DRAIN:?}\n{log}");
 }
+
+/// A copy of fixture checkpoint `rel` (under fixtures/) in a fresh temporary directory.
+fn copy_fixture(rel: &str, tag: &str) -> PathBuf {
+    fn copy(from: &Path, to: &Path) {
+        std::fs::create_dir_all(to).unwrap();
+        for entry in std::fs::read_dir(from).unwrap() {
+            let path = entry.unwrap().path();
+            let target = to.join(path.file_name().unwrap());
+            if path.is_dir() { copy(&path, &target) } else { std::fs::copy(&path, &target).map(drop).unwrap() }
+        }
+    }
+    let dir = std::env::temp_dir().join(format!("a4a-bad-stats-{tag}-{}", std::process::id()));
+    std::fs::remove_dir_all(&dir).ok();
+    copy(&Path::new(env!("CARGO_MANIFEST_DIR")).join("../fixtures").join(rel), &dir);
+    dir
+}
+
+fn load_error(dir: &Path) -> String {
+    match a4a_models::load(dir, &LoadOptions::default()) {
+        Ok(_) => panic!("{} loaded despite invalid statistics", dir.display()),
+        Err(e) => e.to_string(),
+    }
+}
+
+fn edit_json(path: &Path, edit: impl FnOnce(&mut serde_json::Value)) {
+    let mut v: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap();
+    edit(&mut v);
+    std::fs::write(path, v.to_string()).unwrap();
+}
+
+#[test]
+fn checkpoint_statistics_that_would_serve_nan_are_load_errors() {
+    // LeRobot: a NaN in the state normaliser's statistics, written the way safetensors holds it.
+    let dir = copy_fixture("pi0/pi0_tiny", "lerobot");
+    let file = "policy_preprocessor_step_6_normalizer_processor.safetensors";
+    let mut stats = candle_core::safetensors::load(dir.join(file), &candle_core::Device::Cpu).unwrap();
+    for (name, t) in stats.iter_mut().filter(|(n, _)| n.starts_with("observation.state.")) {
+        let mut v = t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        v[0] = f32::NAN;
+        *t = candle_core::Tensor::from_vec(v, t.shape(), &candle_core::Device::Cpu).unwrap();
+        assert!(!name.is_empty());
+    }
+    candle_core::safetensors::save(&stats, dir.join(file)).unwrap();
+    let err = load_error(&dir);
+    assert!(err.contains(file) && err.contains("observation.state.") && err.contains("not finite"), "{err}");
+    std::fs::remove_dir_all(&dir).ok();
+
+    // Octo: a negative std in dataset_statistics.json.
+    let dir = copy_fixture("octo/octo_tiny", "octo");
+    edit_json(&dir.join("dataset_statistics.json"), |v| v["bridge_dataset"]["action"]["std"][0] = (-1.0).into());
+    let err = load_error(&dir);
+    assert!(err.contains("dataset_statistics.json") && err.contains("bridge_dataset.action.std[0]"), "{err}");
+    std::fs::remove_dir_all(&dir).ok();
+
+    // OpenVLA: q01 above q99 in the config's norm_stats.
+    let dir = copy_fixture("openvla/openvla_tiny", "openvla");
+    edit_json(&dir.join("config.json"), |v| {
+        let action = &mut v["norm_stats"]["bridge_tiny"]["action"];
+        let hi = action["q99"][0].as_f64().unwrap();
+        action["q01"][0] = (hi + 1.0).into();
+    });
+    let err = load_error(&dir);
+    assert!(err.contains("config.json") && err.contains("bridge_tiny.action.q01[0]"), "{err}");
+    std::fs::remove_dir_all(&dir).ok();
+}
