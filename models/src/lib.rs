@@ -22,5 +22,5 @@ pub use policies::{LoadOptions, load, parse_dtype, peak_rss_bytes};
 pub use policy::{
     ActionChunk, AffordanceSpec, BatchKey, CameraSpec, Event, EventSink, Family, Frame, Image, Instruction, NoEvents,
     Noise, Observation, Output, Pixels, PointQuery, PointTracks, Policy, PolicySpec, Prepared, PromptLimit, Request,
-    Sampling, Stage,
+    Sampling, Stage, StopCondition, check_stop, stop_requested, with_stop,
 };

@@ -34,6 +34,11 @@ pub const OPENPI_CONNECTIONS: &str = "a4a_openpi_connections";
 pub const WARMUP_DURATION: &str = "a4a_warmup_duration_seconds";
 /// Calls refused for their token, by `reason` (`missing`, `malformed`, `unknown`, `scope`).
 pub const AUTH_REFUSED: &str = "a4a_auth_refused";
+/// Outputs refused because they held NaN or infinity, by `model` (rendered with `_total`).
+pub const NONFINITE_OUTPUTS: &str = "a4a_nonfinite_outputs";
+/// Forward passes stopped before they finished (callers gone, deadlines or the drain deadline
+/// passed), by `model` (rendered with `_total`).
+pub const FORWARDS_STOPPED: &str = "a4a_forwards_stopped";
 
 /// Latency buckets, seconds: 100 µs to 60 s.
 const LATENCY_BUCKETS: &[f64] = &[
@@ -73,6 +78,11 @@ fn describe() {
     describe_gauge!(OPENPI_CONNECTIONS, Unit::Count, "Open connections of the openpi WebSocket endpoint.");
     describe_gauge!(WARMUP_DURATION, Unit::Seconds, "Duration of the warm-up forward.");
     describe_counter!(AUTH_REFUSED, "Calls refused for their bearer token, by reason.");
+    describe_counter!(NONFINITE_OUTPUTS, "Outputs refused with INTERNAL because they held NaN or infinity.");
+    describe_counter!(
+        FORWARDS_STOPPED,
+        "Forward passes stopped early: callers gone, deadlines or the drain deadline passed."
+    );
 }
 
 /// Records a duration in seconds on histogram `name` for `model`.

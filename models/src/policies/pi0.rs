@@ -738,6 +738,7 @@ impl Pi0Model {
         let times = self.time_embeddings(&ts)?;
         let mut x_t = noise.to_dtype(self.precision.heads)?;
         for step in 0..num_steps {
+            crate::policy::check_stop()?;
             let v = self.velocity_at(cache, &x_t, &times.narrow(0, step, 1)?, state)?;
             x_t = (x_t + (v * dt)?)?;
         }
