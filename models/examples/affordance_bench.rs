@@ -57,6 +57,7 @@ fn request(policy: &dyn Policy) -> Result<Request> {
         points,
         sampling: Sampling { seed: Some(0), ..Default::default() },
         unnorm_key: None,
+        guidance: None,
     })
 }
 

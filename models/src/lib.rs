@@ -14,6 +14,7 @@ pub mod nn;
 pub mod policies;
 pub mod policy;
 pub mod preprocess;
+pub mod rtc;
 pub mod sampling;
 
 pub use error::{PolicyError, Result};
@@ -23,3 +24,4 @@ pub use policy::{
     Noise, Observation, Output, Pixels, PointQuery, PointTracks, Policy, PolicySpec, Prepared, Request, Sampling,
     Stage,
 };
+pub use rtc::{ActionSpace, Guidance, PrefixSchedule};

@@ -9,6 +9,7 @@ use std::any::Any;
 use std::fmt;
 
 use crate::error::{PolicyError, Result};
+use crate::rtc::Guidance;
 
 /// A model family: fixes the network and its native action paradigm.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
@@ -297,6 +298,8 @@ pub struct Request {
     pub sampling: Sampling,
     /// Dataset statistics key to un-normalise with; `None` uses the model default.
     pub unnorm_key: Option<String>,
+    /// Real-time chunking: inpaint the chunk toward an earlier one (flow-matching models only).
+    pub guidance: Option<Guidance>,
 }
 
 /// Which prepared jobs may share one forward pass.
@@ -493,6 +496,15 @@ impl PolicySpec {
                 format!("unknown key {key:?}; the model has {:?}", self.unnorm_keys),
             ));
         }
+        if let Some(g) = &req.guidance {
+            if !self.supports_guidance() {
+                return Err(PolicyError::invalid(
+                    "guidance",
+                    format!("{} ({}) takes no real-time chunking guidance", self.family, self.stage),
+                ));
+            }
+            g.validate(self.chunk_size, self.action_dim, "guidance")?;
+        }
         match (&self.affordance, &req.points) {
             (Some(aff), Some(points)) => validate_points(aff, points),
             (Some(_), None) => Err(PolicyError::invalid("query", "an affordance model needs query points")),
@@ -502,6 +514,11 @@ impl PolicySpec {
             }),
             (None, None) => Ok(()),
         }
+    }
+
+    /// Whether requests may carry [`Guidance`]: stage-two flow-matching models (π0, π0.5).
+    pub fn supports_guidance(&self) -> bool {
+        matches!(self.family, Family::Pi0 | Family::Pi05) && self.stage == Stage::Action
     }
 
     fn validate_images(&self, images: &[(String, Image)], field: &str) -> Result<()> {

@@ -37,6 +37,7 @@ use crate::policy::{
     Prepared, Request, Stage,
 };
 use crate::preprocess;
+use crate::rtc::{ActionSpace, BatchGuidance, Guidance, ItemGuidance};
 
 /// Size of one SigLIP attention head (So400m/14); head counts are width / this.
 pub const SIGLIP_HEAD_DIM: usize = 72;
@@ -656,12 +657,28 @@ impl Pi0Model {
         state: Option<&Tensor>,
         num_steps: usize,
     ) -> Result<Tensor> {
+        self.sample_guided(cache, noise, state, num_steps, None)
+    }
+
+    /// [`Pi0Model::sample`] with real-time chunking guidance on the velocity (`crate::rtc`).
+    pub fn sample_guided(
+        &self,
+        cache: &PrefixCache,
+        noise: &Tensor,
+        state: Option<&Tensor>,
+        num_steps: usize,
+        guidance: Option<&BatchGuidance>,
+    ) -> Result<Tensor> {
         let dt = -1.0 / num_steps as f64;
         let mut x_t = noise.clone();
         for step in 0..num_steps {
+            let time = 1.0 + step as f64 * dt;
             // The reference rounds t to F32 before the embedding widens it again.
-            let t = (1.0 + step as f64 * dt) as f32;
-            let v = self.velocity(cache, &x_t, t, state)?;
+            let t = time as f32;
+            let mut v = self.velocity(cache, &x_t, t, state)?;
+            if let Some(g) = guidance {
+                v = g.guide(&x_t, &v, time)?;
+            }
             x_t = (x_t + (v * dt)?)?;
         }
         Ok(x_t)
@@ -776,6 +793,8 @@ struct Job {
     num_steps: usize,
     /// Stage one: the query, for decoding the residuals.
     points: Option<PointQuery>,
+    /// Real-time chunking target and weights.
+    guidance: Option<ItemGuidance>,
 }
 
 /// Stacked model inputs of one batch (what lerobot's `predict_action_chunk` sees after the
@@ -796,6 +815,8 @@ pub struct BatchInputs {
     pub noise: Tensor,
     /// Euler steps.
     pub num_steps: usize,
+    /// Real-time chunking of the guided rows, if any row is guided.
+    pub guidance: Option<BatchGuidance>,
 }
 
 impl BatchInputs {
@@ -1041,7 +1062,10 @@ impl Pi0Policy {
         };
         let noise: Vec<f32> = jobs.iter().flat_map(|j| j.noise.iter().copied()).collect();
         let noise = Tensor::from_vec(noise, (b_sz, self.model.chunk_size(), self.model.max_action_dim()), dev)?;
-        Ok(BatchInputs { images, tokens, lang_mask, state, points, noise, num_steps: first.num_steps })
+        let items: Vec<Option<&ItemGuidance>> = jobs.iter().map(|j| j.guidance.as_ref()).collect();
+        let guidance =
+            BatchGuidance::stack(&items, self.model.chunk_size(), self.model.max_action_dim(), dev)?;
+        Ok(BatchInputs { images, tokens, lang_mask, state, points, noise, num_steps: first.num_steps, guidance })
     }
 
     /// Normalised actions `[B, chunk, max_action_dim]` for stacked inputs (stage one: normalised
@@ -1053,7 +1077,7 @@ impl Pi0Policy {
         }
         let pad = inputs.prefix_pad(self.model.vision_config().num_patches());
         let cache = self.model.prefill(&prefix, &pad)?;
-        self.model.sample(&cache, &inputs.noise, inputs.state.as_ref(), inputs.num_steps)
+        self.model.sample_guided(&cache, &inputs.noise, inputs.state.as_ref(), inputs.num_steps, inputs.guidance.as_ref())
     }
 
     fn tokenize(&self, text: &str) -> Result<(Vec<u32>, Vec<bool>)> {
@@ -1129,6 +1153,17 @@ impl Pi0Policy {
         (noise, req.sampling.num_steps.unwrap_or(self.config.num_inference_steps))
     }
 
+    /// The sampler's guidance inputs; a prefix in robot units is normalised with the
+    /// checkpoint's action statistics (the inverse of the postprocessor).
+    fn item_guidance(&self, g: &Guidance) -> Result<ItemGuidance> {
+        let mut prefix = g.prefix.clone();
+        if g.space == ActionSpace::Robot {
+            self.unnormalizer.normalize(ACTION_KEY, &mut prefix)?;
+        }
+        let (chunk, width) = (self.model.chunk_size(), self.model.max_action_dim());
+        Ok(ItemGuidance::new(g, &prefix, self.spec.action_dim, chunk, width))
+    }
+
     /// Stage one: the point state takes the state's place (π0) or becomes a prefix token
     /// (π0.5); the robot state, if sent, is ignored.
     fn prepare_points(
@@ -1152,7 +1187,7 @@ impl Pi0Policy {
         })?;
         let (noise, num_steps) = self.noise_and_steps(req);
         let key = BatchKey(vec![present_bits, num_steps as u64]);
-        Ok(Prepared::new(key, Job { images, tokens, mask, state, noise, num_steps, points: Some(query) }))
+        Ok(Prepared::new(key, Job { images, tokens, mask, state, noise, num_steps, points: Some(query), guidance: None }))
     }
 }
 
@@ -1210,8 +1245,9 @@ impl Policy for Pi0Policy {
             state.clear();
         }
         let (noise, num_steps) = self.noise_and_steps(req);
+        let guidance = req.guidance.as_ref().map(|g| self.item_guidance(g)).transpose()?;
         let key = BatchKey(vec![present_bits, num_steps as u64]);
-        Ok(Prepared::new(key, Job { images, tokens, mask, state, noise, num_steps, points: None }))
+        Ok(Prepared::new(key, Job { images, tokens, mask, state, noise, num_steps, points: None, guidance }))
     }
 
     fn forward(&self, batch: &[&Prepared], events: &mut dyn EventSink) -> Result<Vec<Output>> {
