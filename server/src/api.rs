@@ -40,6 +40,7 @@ pub fn action_request(req: pb::PredictRequest, limits: &RequestLimits) -> Result
         points: None,
         sampling: sampling(req.sampling, "sampling")?,
         unnorm_key: non_empty(req.unnorm_key),
+        guidance: None,
     })
 }
 
@@ -59,6 +60,7 @@ pub fn affordance_request(
         points: Some(PointQuery { num_points, frames: query.frames as usize, xyz: query.xyz, valid, horizon }),
         sampling: sampling(req.sampling, "sampling")?,
         unnorm_key: None,
+        guidance: None,
     })
 }
 

@@ -150,6 +150,13 @@ impl<J: Queued> BatchQueue<J> {
         self.jobs.push_back(job);
     }
 
+    /// Takes the first queued job `pred` selects out of the queue, if it has not joined a
+    /// batch yet (a session replacing a stale observation).
+    pub fn withdraw(&mut self, pred: impl FnMut(&J) -> bool) -> Option<J> {
+        let i = self.jobs.iter().position(pred)?;
+        self.jobs.remove(i)
+    }
+
     /// Refuses new reservations; queued jobs still run, without waiting for `max_delay`.
     pub fn close(&mut self) {
         self.closed = true;
@@ -261,6 +268,20 @@ mod tests {
         assert_eq!(ids(q.next(t)), vec![0, 1, 2]);
         assert_eq!(ids(q.next(t)), vec![3, 4]);
         assert!(matches!(q.next(t), Next::Idle));
+    }
+
+    #[test]
+    fn a_withdrawn_job_frees_its_slot_and_never_joins_a_batch() {
+        let t = Instant::now();
+        let mut q = BatchQueue::new(limits(8, 0, 2));
+        push(&mut q, job(0, 1, t));
+        push(&mut q, job(1, 1, t));
+        assert_eq!(q.reserve(), Err(Refused::Full));
+        assert_eq!(q.withdraw(|j| j.id == 0).map(|j| j.id), Some(0));
+        assert!(q.withdraw(|j| j.id == 0).is_none());
+        push(&mut q, job(2, 1, t));
+        assert_eq!(ids(q.next(t)), vec![1, 2]);
+        assert!(q.withdraw(|j| j.id == 1).is_none(), "a job in a batch cannot be withdrawn");
     }
 
     #[test]

@@ -15,6 +15,7 @@ use crate::batcher::BatchLimits;
 use crate::embedded;
 use crate::registry::{ModelSpec, checkpoint_version};
 use crate::server::ServerOptions;
+use crate::session::SessionLimits;
 
 /// Default gRPC address (loopback: exposing the server is a deliberate choice).
 pub const DEFAULT_ADDR: &str = "127.0.0.1:50051";
@@ -76,6 +77,12 @@ pub struct ServeArgs {
     /// Seconds a shutdown waits for in-flight requests before cancelling them.
     #[arg(long, env = "A4A_DRAIN_TIMEOUT_SECS", default_value_t = DEFAULT_DRAIN_TIMEOUT_SECS)]
     pub drain_timeout_secs: f64,
+    /// Open `Session` streams allowed at once.
+    #[arg(long, env = "A4A_MAX_SESSIONS", default_value_t = crate::session::DEFAULT_MAX_SESSIONS)]
+    pub max_sessions: usize,
+    /// Seconds a session may stay silent before the server ends it.
+    #[arg(long, env = "A4A_SESSION_IDLE_SECS", default_value_t = crate::session::DEFAULT_IDLE_TIMEOUT.as_secs_f64())]
+    pub session_idle_secs: f64,
 }
 
 /// Errors in the configuration.
@@ -287,6 +294,12 @@ impl ServeArgs {
                 self.drain_timeout_secs
             )));
         }
+        if !(self.session_idle_secs.is_finite() && self.session_idle_secs > 0.0) {
+            return Err(ConfigError::Invalid(format!(
+                "--session-idle-secs {} is not a positive duration",
+                self.session_idle_secs
+            )));
+        }
         let defaults = ServerOptions::default();
         Ok(ServerOptions {
             addr: self.addr,
@@ -295,6 +308,10 @@ impl ServeArgs {
             preprocess_threads: self.preprocess_threads.unwrap_or(defaults.preprocess_threads).max(1),
             drain_timeout: Duration::from_secs_f64(self.drain_timeout_secs),
             http2_keepalive: defaults.http2_keepalive,
+            sessions: SessionLimits {
+                max_sessions: self.max_sessions,
+                idle_timeout: Duration::from_secs_f64(self.session_idle_secs),
+            },
         })
     }
 }

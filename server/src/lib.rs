@@ -16,6 +16,7 @@ pub mod metrics;
 pub mod registry;
 pub mod server;
 pub mod service;
+pub mod session;
 pub mod worker;
 
 pub use batcher::BatchLimits;

@@ -30,6 +30,12 @@ pub const JOBS_DROPPED: &str = "a4a_jobs_dropped";
 pub const MODEL_READY: &str = "a4a_model_ready";
 /// Duration of the warm-up forward, by `model`.
 pub const WARMUP_DURATION: &str = "a4a_warmup_duration_seconds";
+/// Open `Session` streams, by `model`.
+pub const SESSIONS_OPEN: &str = "a4a_sessions_open";
+/// Session observations replaced by a newer one before they ran, by `model`.
+pub const SESSION_SUPERSEDED: &str = "a4a_session_superseded_observations";
+/// Measured session turnaround in control steps (the delay estimate's samples), by `model`.
+pub const SESSION_DELAY_STEPS: &str = "a4a_session_delay_steps";
 
 /// Latency buckets, seconds: 100 µs to 60 s.
 const LATENCY_BUCKETS: &[f64] = &[
@@ -37,6 +43,9 @@ const LATENCY_BUCKETS: &[f64] = &[
 ];
 /// Batch-size buckets (requests).
 const BATCH_BUCKETS: &[f64] = &[1.0, 2.0, 3.0, 4.0, 6.0, 8.0, 12.0, 16.0, 24.0, 32.0, 48.0, 64.0, 128.0, 256.0];
+
+/// Delay buckets, control steps.
+const DELAY_STEP_BUCKETS: &[f64] = &[0.0, 1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 8.0, 10.0, 12.0, 16.0, 20.0, 25.0, 32.0, 50.0];
 
 /// Errors of the metrics exporter.
 #[derive(Debug, thiserror::Error)]
@@ -58,6 +67,8 @@ pub fn install(addr: SocketAddr) -> Result<(), MetricsError> {
         .map_err(err)?
         .set_buckets_for_metric(Matcher::Full(BATCH_SIZE.into()), BATCH_BUCKETS)
         .map_err(err)?
+        .set_buckets_for_metric(Matcher::Full(SESSION_DELAY_STEPS.into()), DELAY_STEP_BUCKETS)
+        .map_err(err)?
         .install()
         .map_err(err)?;
     describe();
@@ -76,6 +87,9 @@ fn describe() {
     describe_counter!(JOBS_DROPPED, "Jobs dropped before running (cancelled, deadline_exceeded).");
     describe_gauge!(MODEL_READY, "1 once the model has warmed up and serves.");
     describe_gauge!(WARMUP_DURATION, Unit::Seconds, "Duration of the warm-up forward.");
+    describe_gauge!(SESSIONS_OPEN, Unit::Count, "Open Session streams.");
+    describe_counter!(SESSION_SUPERSEDED, "Session observations replaced by a newer one before they ran.");
+    describe_histogram!(SESSION_DELAY_STEPS, Unit::Count, "Measured session turnaround in control steps.");
 }
 
 /// Records a duration in seconds on histogram `name` for `model`.

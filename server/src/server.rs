@@ -23,6 +23,7 @@ use tonic_health::server::HealthReporter;
 use crate::api::RequestLimits;
 use crate::registry::{ModelSpec, Registry};
 use crate::service::PolicyApi;
+use crate::session::SessionLimits;
 use crate::worker::ModelState;
 
 /// Grace period after the drain deadline for cancelled streams to send their status.
@@ -45,6 +46,8 @@ pub struct ServerOptions {
     pub drain_timeout: Duration,
     /// HTTP/2 keep-alive ping interval, to notice dead robot links.
     pub http2_keepalive: Option<Duration>,
+    /// Limits on `Session` streams.
+    pub sessions: SessionLimits,
 }
 
 impl Default for ServerOptions {
@@ -56,6 +59,7 @@ impl Default for ServerOptions {
             preprocess_threads: std::thread::available_parallelism().map_or(1, |n| n.get()),
             drain_timeout: Duration::from_secs(10),
             http2_keepalive: Some(Duration::from_secs(30)),
+            sessions: SessionLimits::default(),
         }
     }
 }
@@ -126,7 +130,8 @@ pub async fn start(models: Vec<ModelSpec>, options: ServerOptions) -> Result<Run
         options.preprocess_threads,
         draining.clone(),
         cancel_streams.clone(),
-    );
+    )
+    .with_session_limits(options.sessions);
     let policy_service = PolicyServiceServer::new(api)
         .max_decoding_message_size(options.max_message_bytes)
         .max_encoding_message_size(options.max_message_bytes);

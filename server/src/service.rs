@@ -19,6 +19,7 @@ use crate::error::ServeError;
 use crate::fit;
 use crate::metrics;
 use crate::registry::{Model, Registry};
+use crate::session::{self, SessionLimits, Sessions};
 use crate::worker::{Finished, Job, JobEvent, Reply, RunStats};
 
 /// Messages buffered per stream between its task and the transport.
@@ -33,12 +34,13 @@ pub type PredictEventStream = Pin<Box<dyn Stream<Item = Result<pb::PredictStream
 #[derive(Clone)]
 pub struct PolicyApi {
     inner: Arc<Inner>,
+    sessions: Arc<Sessions>,
 }
 
 struct Inner {
     registry: Arc<Registry>,
     limits: RequestLimits,
-    preprocess: Semaphore,
+    preprocess: Arc<Semaphore>,
     draining: CancellationToken,
     cancel_streams: CancellationToken,
 }
@@ -53,8 +55,28 @@ impl PolicyApi {
         draining: CancellationToken,
         cancel_streams: CancellationToken,
     ) -> Self {
-        let preprocess = Semaphore::new(preprocess_threads.max(1));
-        PolicyApi { inner: Arc::new(Inner { registry, limits, preprocess, draining, cancel_streams }) }
+        let preprocess = Arc::new(Semaphore::new(preprocess_threads.max(1)));
+        PolicyApi {
+            inner: Arc::new(Inner { registry, limits, preprocess, draining, cancel_streams }),
+            sessions: Arc::new(Sessions::new(SessionLimits::default())),
+        }
+    }
+
+    /// The same service with other limits on `Session` streams.
+    pub fn with_session_limits(mut self, limits: SessionLimits) -> Self {
+        self.sessions = Arc::new(Sessions::new(limits));
+        self
+    }
+
+    fn session_context(&self) -> session::Context {
+        let inner = &self.inner;
+        session::Context {
+            registry: Arc::clone(&inner.registry),
+            limits: inner.limits,
+            preprocess: Arc::clone(&inner.preprocess),
+            draining: inner.draining.clone(),
+            cancel: inner.cancel_streams.clone(),
+        }
     }
 }
 
@@ -261,6 +283,19 @@ impl PolicyService for PolicyApi {
         let mut call = Call::new("PredictAffordance", &request);
         let result = self.predict_affordance_inner(&mut call, request.into_inner()).await;
         call.finish(result.map(tonic::Response::new))
+    }
+
+    type SessionStream = session::SessionStream;
+
+    async fn session(
+        &self,
+        request: tonic::Request<tonic::Streaming<pb::SessionRequest>>,
+    ) -> Result<tonic::Response<Self::SessionStream>, Status> {
+        let call = Call::new("Session", &request);
+        let result = session::serve(Arc::clone(&self.sessions), self.session_context(), request.into_inner()).await;
+        // Recorded at open: the stream's own end is the session's business.
+        call.record(result.as_ref().map_or_else(|s| s.code(), |_| Code::Ok));
+        result.map(tonic::Response::new)
     }
 }
 

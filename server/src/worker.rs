@@ -206,6 +206,17 @@ impl ModelQueue {
         }
     }
 
+    /// Takes a queued job back before it joins a batch; `None` when `pred` matches no queued
+    /// job (it runs or ran already).
+    pub fn withdraw(&self, pred: impl FnMut(&Job) -> bool) -> Option<Job> {
+        let mut q = self.lock();
+        let job = q.withdraw(pred);
+        if job.is_some() {
+            self.record_depth(&q);
+        }
+        job
+    }
+
     /// Stops admitting; the model thread runs what is queued, then exits.
     pub fn close(&self) {
         self.lock().close();
@@ -448,5 +459,6 @@ pub fn warmup_request(policy: &dyn Policy) -> Request {
         sampling,
         // A model with several datasets and no default (OpenVLA's base checkpoint) needs a key.
         unnorm_key: if spec.default_unnorm_key.is_none() { spec.unnorm_keys.first().cloned() } else { None },
+        guidance: None,
     }
 }

@@ -58,6 +58,7 @@ fn request(i: u8, seed: u64) -> Request {
         points: None,
         sampling: Sampling { seed: Some(seed), ..Default::default() },
         unnorm_key: None,
+        guidance: None,
     }
 }
 

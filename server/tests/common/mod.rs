@@ -309,6 +309,7 @@ pub fn domain_request(tag: &str, value: u8, state: [f32; STATE_DIM], seed: u64) 
         points: None,
         sampling: a4a_models::Sampling { seed: Some(seed), ..Default::default() },
         unnorm_key: None,
+        guidance: None,
     }
 }
 
