@@ -1,22 +1,32 @@
-//! A fixed-rate control loop against an a4a server, the way a robot runs one: every tick
-//! executes one action from the current chunk, and the next chunk is requested in the
-//! background before the queue runs dry, so the loop never blocks on the network.
+//! A fixed-rate control loop against an a4a server, the way a robot runs one: a `Session` owns
+//! the control clock, every tick executes the action of the current absolute step, and the
+//! next chunk is requested early enough (from the measured delay) that the loop never waits on
+//! the network. `--mode rtc` asks the server for real-time chunking (π0, π0.5), `--mode chunk`
+//! for plain chunks; the boundary jump printed at the end shows the difference.
 //!
 //! ```sh
 //! cargo run --release -p a4a-server -- serve &
-//! cargo run --release -p a4a-client --example control_loop -- --model pi0_tiny --hz 20 --ticks 100
+//! cargo run --release -p a4a-client --example control_loop -- --model pi0_tiny --hz 20 --ticks 200 --mode rtc
 //! ```
 //!
 //! The "robot" is simulated: camera frames are a moving test pattern and the state integrates
 //! the executed actions.
 
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
-use a4a_client::{ActionQueue, Client, Observation, PredictOptions};
+use a4a_client::session::{Session, SessionMode, SessionOptions};
+use a4a_client::{Client, Observation};
 use anyhow::Context;
-use clap::Parser;
-use tokio::sync::mpsc;
+use clap::{Parser, ValueEnum};
 use tokio::time::MissedTickBehavior;
+
+#[derive(Clone, Copy, Debug, ValueEnum)]
+enum Mode {
+    /// Plain chunks, appended.
+    Chunk,
+    /// Real-time chunking.
+    Rtc,
+}
 
 #[derive(Parser)]
 struct Args {
@@ -32,9 +42,12 @@ struct Args {
     /// Control ticks to run.
     #[arg(long, default_value_t = 50)]
     ticks: u64,
-    /// Request the next chunk when this many actions are left (default: half a chunk).
-    #[arg(long)]
-    refill_at: Option<usize>,
+    /// Chunking mode.
+    #[arg(long, value_enum, default_value_t = Mode::Rtc)]
+    mode: Mode,
+    /// Actions executed per chunk (0: the server's default).
+    #[arg(long, default_value_t = 0)]
+    execution_steps: u32,
     /// Instruction.
     #[arg(long, default_value = "pick up the red cube")]
     instruction: String,
@@ -56,71 +69,62 @@ async fn main() -> anyhow::Result<()> {
         Some(name) => client.model_info(name).await?,
         None => client.list_models().await?.into_iter().next().context("the server lists no model")?,
     };
-    let refill_at = args.refill_at.unwrap_or(info.chunk_size as usize / 2);
+    let period = Duration::from_secs_f64(1.0 / args.hz);
+    let mode = match args.mode {
+        Mode::Chunk => SessionMode::Chunk,
+        Mode::Rtc => SessionMode::Rtc,
+    };
+    let mut options = SessionOptions::new(info.name.clone(), mode, period);
+    options.execution_steps = args.execution_steps;
+    options.seed = Some(0);
+    let session = Session::open(&client, options).await.context("opening the session")?;
+    let opened = session.opened();
     println!(
-        "{}: {} cameras, state {}, actions {} x {}; {} Hz, refill at {refill_at} actions left",
+        "{}: generation {}, mode {:?}, chunk {} x {}, {} executed per chunk; {} Hz",
         info.name,
-        info.cameras.len(),
-        info.state_dim,
-        info.chunk_size,
-        info.action_dim,
+        opened.generation,
+        args.mode,
+        opened.chunk_size,
+        opened.action_dim,
+        opened.execution_steps,
         args.hz
     );
 
-    let mut queue = ActionQueue::new(refill_at);
     let mut state = vec![0.0f32; info.state_dim as usize];
-    let (tx, mut rx) = mpsc::unbounded_channel();
-    let mut ticker = tokio::time::interval(Duration::from_secs_f64(1.0 / args.hz));
+    let mut ticker = tokio::time::interval(period);
     ticker.set_missed_tick_behavior(MissedTickBehavior::Skip);
-    let (mut executed, mut starved, mut requests) = (0u64, 0u64, 0u64);
-    let mut latencies: Vec<Duration> = Vec::new();
+    let (mut executed, mut sent) = (0u64, 0u64);
+    let mut last: Option<(u64, Vec<f32>)> = None;
+    let mut max_boundary_jump = 0.0f32;
     for tick in 0..args.ticks {
         ticker.tick().await;
-        while let Ok((answer, stamp, latency)) = rx.try_recv() {
-            match answer {
-                Ok(chunk) => {
-                    queue.receive(&chunk, stamp);
-                    latencies.push(latency);
-                }
-                Err(e) => {
-                    eprintln!("tick {tick}: request failed: {e}");
-                    queue.request_failed();
-                }
-            }
-        }
-        if queue.should_request() {
+        let t = session.tick(|| {
             let mut obs = Observation::new();
             for cam in &info.cameras {
                 obs = obs.image(&cam.name, &frame(cam.width, cam.height, tick));
             }
-            let obs = obs.state(state.clone()).instruction(args.instruction.clone());
-            let stamp = queue.request_sent();
-            requests += 1;
-            let (client, model, tx) = (client.clone(), info.name.clone(), tx.clone());
-            tokio::spawn(async move {
-                let t0 = Instant::now();
-                let answer = client.predict_with(&model, obs, &PredictOptions::seeded(tick)).await.map(|p| p.chunk);
-                let _ = tx.send((answer, stamp, t0.elapsed()));
-            });
+            obs.state(state.clone()).instruction(args.instruction.clone())
+        })?;
+        sent += u64::from(t.sent.is_some());
+        let Some(action) = t.action else { continue };
+        executed += 1;
+        if let Some((chunk, prev)) = &last
+            && *chunk != t.chunk_id
+        {
+            let jump = prev.iter().zip(&action).map(|(a, b)| (a - b).abs()).fold(0.0, f32::max);
+            max_boundary_jump = max_boundary_jump.max(jump);
         }
-        match queue.pop() {
-            Some(action) => {
-                executed += 1;
-                for (s, a) in state.iter_mut().zip(&action) {
-                    *s += a / args.hz as f32;
-                }
-            }
-            None => starved += 1,
+        for (s, a) in state.iter_mut().zip(&action) {
+            *s += a / args.hz as f32;
         }
+        last = Some((t.chunk_id, action));
     }
-    latencies.sort();
-    let pct = |q: f64| latencies.get(((latencies.len() as f64 - 1.0) * q).round() as usize).copied();
     println!(
-        "{} ticks: {executed} actions executed, {starved} ticks without an action, {requests} requests",
-        args.ticks
+        "{} ticks: {executed} actions executed, {} ticks without an action, {sent} observations sent, delay estimate {:?} steps",
+        args.ticks,
+        session.missed(),
+        session.delay()
     );
-    if let (Some(p50), Some(max)) = (pct(0.5), latencies.last()) {
-        println!("request latency p50 {:.2} ms, max {:.2} ms", p50.as_secs_f64() * 1e3, max.as_secs_f64() * 1e3);
-    }
+    println!("largest action jump at a chunk boundary: {max_boundary_jump:.4}");
     Ok(())
 }

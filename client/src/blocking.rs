@@ -67,6 +67,12 @@ impl Client {
         self.runtime.block_on(self.inner.predict_affordance(model, observation, query, options))
     }
 
+    /// Opens a control session; its ticks never block (see [`crate::Session`]).
+    pub fn open_session(&self, options: crate::SessionOptions) -> Result<Session> {
+        let inner = self.runtime.block_on(crate::Session::open(&self.inner, options))?;
+        Ok(Session { inner, _runtime: Arc::clone(&self.runtime) })
+    }
+
     /// The chunk step by step, as an iterator of events ending with [`StreamEvent::Done`].
     pub fn predict_stream(&self, model: &str, observation: Observation, options: &PredictOptions) -> Result<Stream> {
         let inner = self.runtime.block_on(self.inner.predict_stream(model, observation, options))?;
@@ -85,5 +91,19 @@ impl Iterator for Stream {
 
     fn next(&mut self) -> Option<Self::Item> {
         self.runtime.block_on(self.inner.next()).transpose()
+    }
+}
+
+/// A blocking control session: [`crate::Session`] kept serviced by the client's runtime.
+pub struct Session {
+    inner: crate::Session,
+    _runtime: Arc<Runtime>,
+}
+
+impl std::ops::Deref for Session {
+    type Target = crate::Session;
+
+    fn deref(&self) -> &crate::Session {
+        &self.inner
     }
 }

@@ -14,7 +14,9 @@
 //! # Ok(()) }
 //! ```
 //!
-//! [`ActionQueue`] turns chunks into one action per control tick; [`Client::predict_affordance`]
+//! [`Session`] is a robot's control session: it owns the control clock, merges chunks by
+//! absolute step and asks for real-time chunking; [`ActionQueue`] turns unary chunks into one
+//! action per control tick; [`Client::predict_affordance`]
 //! asks a stage-one model for point tracks and fitted rigid motions; [`blocking::Client`] wraps
 //! everything for callers without an async runtime.
 
@@ -28,9 +30,11 @@ use tonic::transport::{Channel, Endpoint};
 
 mod affordance;
 pub mod blocking;
+pub mod session;
 
 pub use a4a_proto::v1::{ModelInfo, Timing};
 pub use affordance::{Affordance, AffordanceOptions, PointQuery, PointTracks, RigidMotion};
+pub use session::{Session, SessionOptions};
 
 /// Largest message the client sends or accepts (matches the server default).
 pub const MAX_MESSAGE_BYTES: usize = 64 << 20;
