@@ -81,13 +81,7 @@ async fn main() -> anyhow::Result<()> {
     let opened = session.opened();
     println!(
         "{}: generation {}, mode {:?}, chunk {} x {}, {} executed per chunk; {} Hz",
-        info.name,
-        opened.generation,
-        args.mode,
-        opened.chunk_size,
-        opened.action_dim,
-        opened.execution_steps,
-        args.hz
+        info.name, opened.generation, args.mode, opened.chunk_size, opened.action_dim, opened.execution_steps, args.hz
     );
 
     let mut state = vec![0.0f32; info.state_dim as usize];

@@ -261,22 +261,16 @@ impl Session {
         let mut responses = client.raw().session(ReceiverStream::new(rx)).await?.into_inner();
         let opened = match responses.next().await {
             Some(Ok(pb::SessionResponse { msg: Some(pb::session_response::Msg::Opened(o)) })) => o,
-            Some(Ok(other)) => return Err(ClientError::InvalidResponse(format!("expected SessionOpened, got {other:?}"))),
+            Some(Ok(other)) => {
+                return Err(ClientError::InvalidResponse(format!("expected SessionOpened, got {other:?}")));
+            }
             Some(Err(status)) => return Err(status.into()),
             None => return Err(ClientError::InvalidResponse("the session ended before it opened".into())),
         };
-        let clock = Clock::new(
-            options.mode,
-            opened.chunk_size as usize,
-            opened.execution_steps as usize,
-            options.margin,
-        );
-        let shared = Arc::new(Mutex::new(Shared {
-            clock,
-            chunks: Vec::new(),
-            error: None,
-            dim: opened.action_dim as usize,
-        }));
+        let clock =
+            Clock::new(options.mode, opened.chunk_size as usize, opened.execution_steps as usize, options.margin);
+        let shared =
+            Arc::new(Mutex::new(Shared { clock, chunks: Vec::new(), error: None, dim: opened.action_dim as usize }));
         let reader = tokio::spawn(read(responses, Arc::clone(&shared)));
         Ok(Session { shared, tx, opened, reader })
     }
@@ -363,7 +357,8 @@ async fn read(mut responses: tonic::Streaming<pb::SessionResponse>, shared: Arc<
                     None => (Vec::new(), 0),
                 };
                 if dim != s.dim || values.len() % dim.max(1) != 0 {
-                    s.error = Some(ClientError::InvalidResponse(format!("chunk of dim {dim}, the session has {}", s.dim)));
+                    s.error =
+                        Some(ClientError::InvalidResponse(format!("chunk of dim {dim}, the session has {}", s.dim)));
                     return;
                 }
                 if s.clock.merge(&c, &values, dim) {

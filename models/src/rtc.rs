@@ -183,7 +183,12 @@ pub struct BatchGuidance {
 
 impl BatchGuidance {
     /// Stacks the items of one batch; `None` when no item is guided (the plain loop runs).
-    pub fn stack(items: &[Option<&ItemGuidance>], chunk: usize, max_action_dim: usize, device: &Device) -> Result<Option<Self>> {
+    pub fn stack(
+        items: &[Option<&ItemGuidance>],
+        chunk: usize,
+        max_action_dim: usize,
+        device: &Device,
+    ) -> Result<Option<Self>> {
         if items.iter().all(Option::is_none) {
             return Ok(None);
         }

@@ -52,8 +52,7 @@ fn fixture(kind: &str) -> Result<Fixture> {
     let model = grid["models"][kind]["model"].as_str().context("model")?;
     let inputs = grid["models"][kind]["inputs"].as_str().context("inputs")?;
     let policy = Pi0Policy::load(&root().join("pi0").join(model), None, &Device::Cpu)?;
-    let requests =
-        batch_io::read_requests(&root().join("pi0/cases").join(inputs), &policy, &BatchOptions::default())?;
+    let requests = batch_io::read_requests(&root().join("pi0/cases").join(inputs), &policy, &BatchOptions::default())?;
     let expected = load(&root().join(format!("rtc/{kind}.safetensors")))?;
     Ok(Fixture { policy, requests, expected, grid })
 }

@@ -174,15 +174,15 @@ async fn sessions_batch_with_predict() {
 
 #[tokio::test]
 async fn the_session_keeps_the_observation_history() {
-    let (_server, client, toy) =
-        toy_server(Toy::new(Family::Octo, H).with_history(2), SessionLimits::default()).await;
+    let (_server, client, toy) = toy_server(Toy::new(Family::Octo, H).with_history(2), SessionLimits::default()).await;
     let (mut conn, _) = Conn::open(&client, open_msg("toy", pb::SessionMode::Chunk)).await.unwrap();
     for (seq, cursor) in [(1, 0), (2, 4), (3, 8)] {
         conn.observe(seq, cursor, &format!("o{seq}"), None).await;
         conn.chunk().await;
     }
     let log = toy.log.lock().unwrap();
-    let histories: Vec<Vec<Vec<f32>>> = log.iter().flatten().filter(|(t, _)| t.starts_with('o')).map(|(_, h)| h.clone()).collect();
+    let histories: Vec<Vec<Vec<f32>>> =
+        log.iter().flatten().filter(|(t, _)| t.starts_with('o')).map(|(_, h)| h.clone()).collect();
     assert_eq!(histories, vec![vec![], vec![vec![0.0]], vec![vec![0.0], vec![4.0]]]);
 }
 

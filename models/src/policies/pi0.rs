@@ -1063,8 +1063,7 @@ impl Pi0Policy {
         let noise: Vec<f32> = jobs.iter().flat_map(|j| j.noise.iter().copied()).collect();
         let noise = Tensor::from_vec(noise, (b_sz, self.model.chunk_size(), self.model.max_action_dim()), dev)?;
         let items: Vec<Option<&ItemGuidance>> = jobs.iter().map(|j| j.guidance.as_ref()).collect();
-        let guidance =
-            BatchGuidance::stack(&items, self.model.chunk_size(), self.model.max_action_dim(), dev)?;
+        let guidance = BatchGuidance::stack(&items, self.model.chunk_size(), self.model.max_action_dim(), dev)?;
         Ok(BatchInputs { images, tokens, lang_mask, state, points, noise, num_steps: first.num_steps, guidance })
     }
 
@@ -1077,7 +1076,13 @@ impl Pi0Policy {
         }
         let pad = inputs.prefix_pad(self.model.vision_config().num_patches());
         let cache = self.model.prefill(&prefix, &pad)?;
-        self.model.sample_guided(&cache, &inputs.noise, inputs.state.as_ref(), inputs.num_steps, inputs.guidance.as_ref())
+        self.model.sample_guided(
+            &cache,
+            &inputs.noise,
+            inputs.state.as_ref(),
+            inputs.num_steps,
+            inputs.guidance.as_ref(),
+        )
     }
 
     fn tokenize(&self, text: &str) -> Result<(Vec<u32>, Vec<bool>)> {
@@ -1187,7 +1192,10 @@ impl Pi0Policy {
         })?;
         let (noise, num_steps) = self.noise_and_steps(req);
         let key = BatchKey(vec![present_bits, num_steps as u64]);
-        Ok(Prepared::new(key, Job { images, tokens, mask, state, noise, num_steps, points: Some(query), guidance: None }))
+        Ok(Prepared::new(
+            key,
+            Job { images, tokens, mask, state, noise, num_steps, points: Some(query), guidance: None },
+        ))
     }
 }
 

@@ -238,7 +238,8 @@ impl Settings {
         if h == 0 {
             return Err(ServeError::Unsupported(format!("model {:?} returns no action chunks", model.name)));
         }
-        let mut cfg = SessionConfig::new(mode, h, spec.action_dim, Duration::from_micros(open.control_period_us.into()));
+        let mut cfg =
+            SessionConfig::new(mode, h, spec.action_dim, Duration::from_micros(open.control_period_us.into()));
         cfg.history_frames = spec.history_frames;
         if open.execution_steps > 0 {
             let s = open.execution_steps as usize;
@@ -452,7 +453,9 @@ impl SessionTask {
         let reservation = model.queue.reserve()?;
         let obs = p.observation;
         let continuation = match obs.continuation {
-            Some(t) if !(t.shape.is_empty() && t.values.is_empty()) => Some(continuation(t, self.state.config().action_dim)?),
+            Some(t) if !(t.shape.is_empty() && t.values.is_empty()) => {
+                Some(continuation(t, self.state.config().action_dim)?)
+            }
             _ => None,
         };
         let plan = self.state.plan(p.cursor, obs.chunk_id, obs.delay.map(|d| d as usize), continuation)?;

@@ -240,7 +240,8 @@ impl SessionState {
                 (values, rows)
             }
             None => {
-                let chunk = if chunk_id == 0 { self.chunks.back() } else { self.chunks.iter().find(|c| c.id == chunk_id) };
+                let chunk =
+                    if chunk_id == 0 { self.chunks.back() } else { self.chunks.iter().find(|c| c.id == chunk_id) };
                 let Some(chunk) = chunk else {
                     if chunk_id != 0 {
                         return Err(ServeError::invalid(
@@ -268,7 +269,12 @@ impl SessionState {
             schedule: self.cfg.rtc.schedule,
             max_guidance_weight: self.cfg.rtc.max_guidance_weight,
         };
-        Ok(Plan { guidance: Some(guidance), delay: delay.min(guided_horizon), continuation_steps: rows, guided_horizon })
+        Ok(Plan {
+            guidance: Some(guidance),
+            delay: delay.min(guided_horizon),
+            continuation_steps: rows,
+            guided_horizon,
+        })
     }
 
     /// Gives an observation without history the session's earlier frames (models with an

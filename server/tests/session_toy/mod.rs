@@ -197,7 +197,10 @@ impl Policy for Toy {
             x = (x + (v * dt)?)?;
         }
         let rows = x.flatten_from(1)?.to_vec2::<f32>()?;
-        Ok(rows.into_iter().map(|values| Output::Actions(ActionChunk { steps: h, dim: 1, values, tokens: None })).collect())
+        Ok(rows
+            .into_iter()
+            .map(|values| Output::Actions(ActionChunk { steps: h, dim: 1, values, tokens: None }))
+            .collect())
     }
 }
 
@@ -257,7 +260,10 @@ pub async fn start(client: &a4a_client::Client, open: pb::SessionOpen) -> Result
 
 impl Conn {
     /// Opens and reads `SessionOpened`, or returns the status the server ended with.
-    pub async fn open(client: &a4a_client::Client, open: pb::SessionOpen) -> Result<(Conn, pb::SessionOpened), tonic::Status> {
+    pub async fn open(
+        client: &a4a_client::Client,
+        open: pb::SessionOpen,
+    ) -> Result<(Conn, pb::SessionOpened), tonic::Status> {
         let mut conn = start(client, open).await?;
         match conn.next().await? {
             Some(pb::session_response::Msg::Opened(o)) => Ok((conn, o)),
@@ -268,13 +274,8 @@ impl Conn {
     /// Sends an observation at `cursor` (state `[cursor]`), tagged `tag`.
     pub async fn observe(&self, sequence: u64, cursor: u64, tag: &str, delay: Option<u32>) {
         let observation = a4a_client::Observation::new().state(vec![cursor as f32]).instruction(tag).into_proto();
-        let obs = pb::SessionObservation {
-            sequence,
-            cursor,
-            observation: Some(observation),
-            delay,
-            ..Default::default()
-        };
+        let obs =
+            pb::SessionObservation { sequence, cursor, observation: Some(observation), delay, ..Default::default() };
         self.tx.send(pb::SessionRequest { msg: Some(pb::session_request::Msg::Observation(obs)) }).await.unwrap();
     }
 
