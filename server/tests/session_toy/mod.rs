@@ -40,6 +40,9 @@ pub fn mode(k: f32, n: f32) -> f32 {
     k * (AMP * (2.0 * std::f32::consts::PI * n / PERIOD).sin() + OFFSET)
 }
 
+/// One job as it reached `forward`: its tag and the states of its history frames.
+pub type Seen = (String, Vec<Vec<f32>>);
+
 /// A gate that holds `forward` while closed.
 #[derive(Default)]
 pub struct Gate {
@@ -87,7 +90,7 @@ pub struct Toy {
     /// Holds forwards while closed.
     pub gate: Arc<Gate>,
     /// Per batch: (tag, history states) of every job that reached forward.
-    pub log: Mutex<Vec<Vec<(String, Vec<Vec<f32>>)>>>,
+    pub log: Mutex<Vec<Vec<Seen>>>,
 }
 
 struct Job {
