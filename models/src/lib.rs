@@ -15,6 +15,7 @@ pub mod policies;
 pub mod policy;
 pub mod preprocess;
 pub mod pt;
+pub mod rtc;
 pub mod sampling;
 
 pub use error::{PolicyError, Result};
@@ -24,3 +25,4 @@ pub use policy::{
     Noise, Observation, Output, Pixels, PointQuery, PointTracks, Policy, PolicySpec, Prepared, PromptLimit, Request,
     Sampling, Stage, StopCondition, check_stop, stop_requested, with_stop,
 };
+pub use rtc::{ActionSpace, Guidance, PrefixSchedule};

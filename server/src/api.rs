@@ -148,6 +148,7 @@ pub fn action_request(req: pb::PredictRequest, spec: &PolicySpec, limits: &Model
         points: None,
         sampling,
         unnorm_key: non_empty(req.unnorm_key),
+        guidance: None,
     })
 }
 
@@ -190,6 +191,7 @@ pub fn affordance_request(
         points: Some(PointQuery { num_points, frames, xyz: query.xyz, valid, horizon }),
         sampling,
         unnorm_key: None,
+        guidance: None,
     })
 }
 

@@ -18,6 +18,7 @@ use crate::security::auth::TOKENS_ENV;
 use crate::security::tls::TlsPaths;
 use crate::security::{AuthPolicy, SecurityError, SecurityOptions, TokenSet};
 use crate::server::ServerOptions;
+use crate::session::SessionLimits;
 
 /// Default gRPC address (loopback: exposing the server is a deliberate choice).
 pub const DEFAULT_ADDR: &str = "127.0.0.1:50051";
@@ -92,6 +93,12 @@ pub struct ServeArgs {
     /// Seconds a shutdown waits for in-flight requests before cancelling them.
     #[arg(long, env = "A4A_DRAIN_TIMEOUT_SECS", default_value_t = DEFAULT_DRAIN_TIMEOUT_SECS)]
     pub drain_timeout_secs: f64,
+    /// Open `Session` streams allowed at once.
+    #[arg(long, env = "A4A_MAX_SESSIONS", default_value_t = crate::session::DEFAULT_MAX_SESSIONS)]
+    pub max_sessions: usize,
+    /// Seconds a session may stay silent before the server ends it.
+    #[arg(long, env = "A4A_SESSION_IDLE_SECS", default_value_t = crate::session::DEFAULT_IDLE_TIMEOUT.as_secs_f64())]
+    pub session_idle_secs: f64,
 
     // Security (docs/operations.md, "Security").
     /// Server certificate chain, PEM: serves gRPC and metrics over TLS (needs `--tls-key`).
@@ -402,6 +409,12 @@ impl ServeArgs {
                 self.drain_timeout_secs
             )));
         }
+        if !(self.session_idle_secs.is_finite() && self.session_idle_secs > 0.0) {
+            return Err(ConfigError::Invalid(format!(
+                "--session-idle-secs {} is not a positive duration",
+                self.session_idle_secs
+            )));
+        }
         let defaults = ServerOptions::default();
         let limits = RequestLimits {
             max_image_pixels: self.max_image_pixels,
@@ -442,6 +455,10 @@ impl ServeArgs {
             http2_keepalive: defaults.http2_keepalive,
             security: self.security_options()?,
             openpi,
+            sessions: SessionLimits {
+                max_sessions: self.max_sessions,
+                idle_timeout: Duration::from_secs_f64(self.session_idle_secs),
+            },
         })
     }
 

@@ -19,6 +19,7 @@ pub mod registry;
 pub mod security;
 pub mod server;
 pub mod service;
+pub mod session;
 pub mod worker;
 
 pub use batcher::BatchLimits;

@@ -39,6 +39,12 @@ pub const NONFINITE_OUTPUTS: &str = "a4a_nonfinite_outputs";
 /// Forward passes stopped before they finished (callers gone, deadlines or the drain deadline
 /// passed), by `model` (rendered with `_total`).
 pub const FORWARDS_STOPPED: &str = "a4a_forwards_stopped";
+/// Open `Session` streams, by `model`.
+pub const SESSIONS_OPEN: &str = "a4a_sessions_open";
+/// Session observations replaced by a newer one before they ran, by `model`.
+pub const SESSION_SUPERSEDED: &str = "a4a_session_superseded_observations";
+/// Measured session turnaround in control steps (the delay estimate's samples), by `model`.
+pub const SESSION_DELAY_STEPS: &str = "a4a_session_delay_steps";
 
 /// Latency buckets, seconds: 100 µs to 60 s.
 const LATENCY_BUCKETS: &[f64] = &[
@@ -46,6 +52,9 @@ const LATENCY_BUCKETS: &[f64] = &[
 ];
 /// Batch-size buckets (requests).
 const BATCH_BUCKETS: &[f64] = &[1.0, 2.0, 3.0, 4.0, 6.0, 8.0, 12.0, 16.0, 24.0, 32.0, 48.0, 64.0, 128.0, 256.0];
+
+/// Delay buckets, control steps.
+const DELAY_STEP_BUCKETS: &[f64] = &[0.0, 1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 8.0, 10.0, 12.0, 16.0, 20.0, 25.0, 32.0, 50.0];
 
 /// Errors of the metrics recorder.
 #[derive(Debug, thiserror::Error)]
@@ -59,6 +68,7 @@ pub fn install() -> Result<PrometheusHandle, MetricsError> {
         .with_recommended_naming(true)
         .set_buckets_for_metric(Matcher::Suffix("_seconds".into()), LATENCY_BUCKETS)?
         .set_buckets_for_metric(Matcher::Full(BATCH_SIZE.into()), BATCH_BUCKETS)?
+        .set_buckets_for_metric(Matcher::Full(SESSION_DELAY_STEPS.into()), DELAY_STEP_BUCKETS)?
         .install_recorder()?;
     describe();
     Ok(handle)
@@ -83,6 +93,9 @@ fn describe() {
         FORWARDS_STOPPED,
         "Forward passes stopped early: callers gone, deadlines or the drain deadline passed."
     );
+    describe_gauge!(SESSIONS_OPEN, Unit::Count, "Open Session streams.");
+    describe_counter!(SESSION_SUPERSEDED, "Session observations replaced by a newer one before they ran.");
+    describe_histogram!(SESSION_DELAY_STEPS, Unit::Count, "Measured session turnaround in control steps.");
 }
 
 /// Records a duration in seconds on histogram `name` for `model`.

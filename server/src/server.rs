@@ -27,6 +27,7 @@ use crate::api::RequestLimits;
 use crate::registry::{ModelSpec, Registry};
 use crate::security::{self, AuthLayer, SecurityOptions};
 use crate::service::PolicyApi;
+use crate::session::SessionLimits;
 use crate::worker::ModelState;
 
 /// Grace period after the drain deadline for stopped calls and streams to send their status.
@@ -55,6 +56,8 @@ pub struct ServerOptions {
     pub security: SecurityOptions,
     /// The openpi-compatible WebSocket endpoint, when enabled.
     pub openpi: Option<crate::openpi::OpenpiOptions>,
+    /// Limits on `Session` streams.
+    pub sessions: SessionLimits,
 }
 
 impl Default for ServerOptions {
@@ -67,6 +70,7 @@ impl Default for ServerOptions {
             http2_keepalive: Some(Duration::from_secs(30)),
             security: SecurityOptions::default(),
             openpi: None,
+            sessions: SessionLimits::default(),
         }
     }
 }
@@ -148,7 +152,8 @@ pub async fn start(models: Vec<ModelSpec>, options: ServerOptions) -> Result<Run
         options.preprocess_threads,
         draining.clone(),
         cancel_streams.clone(),
-    );
+    )
+    .with_session_limits(options.sessions);
     let openpi_addr = match &options.openpi {
         Some(openpi) => {
             let bound =
