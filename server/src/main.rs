@@ -26,7 +26,7 @@ struct Cli {
 #[derive(Subcommand)]
 enum Command {
     /// Serve models over gRPC (a4a.v1.PolicyService, health, reflection) with metrics.
-    Serve(ServeArgs),
+    Serve(Box<ServeArgs>),
     /// Run a model on a safetensors batch of LeRobot-named inputs and write the outputs.
     Predict(predict::PredictArgs),
     /// Convert an Octo checkpoint directory (Flax msgpack) to one with model.safetensors.
@@ -55,7 +55,7 @@ fn main() -> std::process::ExitCode {
 
 fn run(command: Command) -> anyhow::Result<()> {
     match command {
-        Command::Serve(args) => serve(args),
+        Command::Serve(args) => serve(*args),
         Command::Predict(args) => predict::run(args),
         Command::Convert(args) => convert::run(args),
         Command::Transfer(args) => transfer::run(args),
