@@ -13,7 +13,8 @@ use std::time::{Duration, Instant};
 
 use a4a_client::{Observation, PredictOptions, StreamEvent};
 use a4a_models::{LoadOptions, Policy, PolicyError};
-use common::{Double, PATIENCE, limits, model, obs, serve, wait_depth, wait_serving};
+use a4a_server::ServerOptions;
+use common::{Double, PATIENCE, limits, model, obs, serve, serve_with, wait_depth, wait_serving};
 use tonic::Code;
 
 /// Working size of the tiny π0 checkpoints' cameras.
@@ -165,10 +166,17 @@ fn every_family_stops_when_its_stop_condition_holds() {
     }
 }
 
+/// Server options that admit the most denoising steps any model may run (long forwards).
+fn most_steps() -> ServerOptions {
+    let mut options = ServerOptions::default();
+    options.limits.max_num_steps = Some(a4a_models::policy::MAX_NUM_STEPS);
+    options
+}
+
 #[tokio::test]
 async fn a_forward_whose_caller_gave_up_stops_between_steps() {
     metrics_addr();
-    let (server, client) = serve(vec![model("pi0-stop", load("pi0_tiny"), limits(4, 0, 8))]).await;
+    let (server, client) = serve_with(vec![model("pi0-stop", load("pi0_tiny"), limits(4, 0, 8))], most_steps()).await;
     wait_ready(server.local_addr(), "pi0-stop").await;
     // The most steps a request may ask for: far longer than its deadline.
     let long = PredictOptions {
@@ -262,6 +270,7 @@ fn spawn_server(args: &[&str]) -> (Server, SocketAddr) {
     let mut child = Command::new(env!("CARGO_BIN_EXE_a4a-server"))
         .args(["serve", "--addr", "127.0.0.1:0", "--no-metrics", "--drain-timeout-secs"])
         .arg(DRAIN.as_secs_f64().to_string())
+        .args(["--max-num-steps", &a4a_models::policy::MAX_NUM_STEPS.to_string()])
         .args(args)
         .env("RUST_LOG", "info")
         .env("NO_COLOR", "1")
