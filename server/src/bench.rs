@@ -65,6 +65,7 @@ pub fn run(args: BenchArgs) -> anyhow::Result<()> {
     let line = serde_json::json!({
         "model": args.model.display().to_string(),
         "device": args.device,
+        "host": a4a_models::nn::gemm::describe(),
         "dtype": policy.spec().dtype,
         "load_s": load_s,
         "load_peak_rss_bytes": load_peak_rss,

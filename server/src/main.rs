@@ -78,6 +78,8 @@ fn serve(args: ServeArgs) -> anyhow::Result<()> {
     } else {
         None
     };
+    // Hosts of one machine kind differ (AMX, AVX-512 BF16, AVX-512F only): say which kernel runs.
+    tracing::info!(host = %a4a_models::nn::gemm::describe(), "cpu");
     let models = a4a_server::config::load(&plan, embedded.as_ref())?;
     let runtime = tokio::runtime::Builder::new_multi_thread().enable_all().build().context("starting tokio")?;
     let served = runtime.block_on(async {

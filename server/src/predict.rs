@@ -55,6 +55,7 @@ pub fn run(args: PredictArgs) -> anyhow::Result<()> {
         unnorm_key: args.unnorm_key.clone(),
         dtype: parse_dtype(&args.dtype)?,
     };
+    tracing::info!(host = %a4a_models::nn::gemm::describe(), "cpu");
     let t0 = Instant::now();
     let policy = a4a_models::load(&args.model, &opts).with_context(|| format!("loading {}", args.model.display()))?;
     tracing::info!(

@@ -11,7 +11,9 @@
 //! `lerobot/policies/pi_gemma.py` (lerobot 0.6.1).
 
 use candle_core::{D, DType, Device, Result, Tensor};
-use candle_nn::{Linear, Module, VarBuilder, linear, linear_no_bias};
+use candle_nn::{Module, VarBuilder};
+
+use crate::nn::linear::{Linear, linear, linear_no_bias};
 
 use super::activation::gelu_tanh;
 use super::attention::attention;

@@ -10,7 +10,9 @@
 //! tables in that dtype, softmax and the RMSNorm statistics in F32 (the reference upcasts both).
 
 use candle_core::{DType, Device, Module, Result, Tensor};
-use candle_nn::{Embedding, Linear, VarBuilder};
+use candle_nn::{Embedding, VarBuilder};
+
+use crate::nn::linear::{Linear, linear_no_bias};
 use serde::Deserialize;
 
 /// Width of one attention head in every Llama-2 checkpoint; head counts follow from it when the
@@ -233,10 +235,10 @@ impl Attention {
         let kv_dim = d.num_kv_heads * d.head_dim;
         let q_dim = d.num_heads * d.head_dim;
         Ok(Attention {
-            q_proj: candle_nn::linear_no_bias(d.hidden_size, q_dim, vb.pp("q_proj"))?,
-            k_proj: candle_nn::linear_no_bias(d.hidden_size, kv_dim, vb.pp("k_proj"))?,
-            v_proj: candle_nn::linear_no_bias(d.hidden_size, kv_dim, vb.pp("v_proj"))?,
-            o_proj: candle_nn::linear_no_bias(q_dim, d.hidden_size, vb.pp("o_proj"))?,
+            q_proj: linear_no_bias(d.hidden_size, q_dim, vb.pp("q_proj"))?,
+            k_proj: linear_no_bias(d.hidden_size, kv_dim, vb.pp("k_proj"))?,
+            v_proj: linear_no_bias(d.hidden_size, kv_dim, vb.pp("v_proj"))?,
+            o_proj: linear_no_bias(q_dim, d.hidden_size, vb.pp("o_proj"))?,
             num_heads: d.num_heads,
             num_kv_heads: d.num_kv_heads,
             head_dim: d.head_dim,
@@ -297,9 +299,9 @@ struct Mlp {
 impl Mlp {
     fn new(d: &LlamaDims, vb: VarBuilder) -> Result<Self> {
         Ok(Mlp {
-            gate_proj: candle_nn::linear_no_bias(d.hidden_size, d.intermediate_size, vb.pp("gate_proj"))?,
-            up_proj: candle_nn::linear_no_bias(d.hidden_size, d.intermediate_size, vb.pp("up_proj"))?,
-            down_proj: candle_nn::linear_no_bias(d.intermediate_size, d.hidden_size, vb.pp("down_proj"))?,
+            gate_proj: linear_no_bias(d.hidden_size, d.intermediate_size, vb.pp("gate_proj"))?,
+            up_proj: linear_no_bias(d.hidden_size, d.intermediate_size, vb.pp("up_proj"))?,
+            down_proj: linear_no_bias(d.intermediate_size, d.hidden_size, vb.pp("down_proj"))?,
         })
     }
 }
@@ -412,8 +414,8 @@ impl Llama {
         let norm = RmsNorm::new(hidden_size, cfg.rms_norm_eps, vb_m.pp("norm"))?;
         let lm_head = match (with_lm_head, cfg.tie_word_embeddings) {
             (false, _) => None,
-            (true, true) => Some(Linear::new(embed.clone(), None)),
-            (true, false) => Some(candle_nn::linear_no_bias(hidden_size, vocab_size, vb.pp("lm_head"))?),
+            (true, true) => Some(Linear::shared(embed.clone())),
+            (true, false) => Some(linear_no_bias(hidden_size, vocab_size, vb.pp("lm_head"))?),
         };
         Ok(Llama {
             embed_tokens: Embedding::new(embed, hidden_size),

@@ -4,7 +4,9 @@
 pub mod activation;
 pub mod attention;
 mod cpu;
+pub mod gemm;
 pub mod gemma;
+pub mod linear;
 pub mod llama;
 pub mod octo;
 pub mod rope;

@@ -5,7 +5,9 @@
 //! `post_layernorm.*`).
 
 use candle_core::{Result, Tensor};
-use candle_nn::{LayerNorm, Linear, Module, VarBuilder, layer_norm, linear};
+use candle_nn::{LayerNorm, Module, VarBuilder, layer_norm};
+
+use crate::nn::linear::{Linear, linear};
 
 use super::activation::gelu_tanh;
 use super::attention::attention;

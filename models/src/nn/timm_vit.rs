@@ -12,7 +12,9 @@
 //! (candle's kernel, like PyTorch's, rounds once at the end).
 
 use candle_core::{DType, Module, Result, Tensor};
-use candle_nn::{LayerNorm, LayerNormConfig, Linear, VarBuilder};
+use candle_nn::{LayerNorm, LayerNormConfig, VarBuilder};
+
+use crate::nn::linear::{Linear, linear};
 
 /// timm's LayerNorm epsilon for these models.
 const VIT_LN_EPS: f64 = 1e-6;
@@ -65,8 +67,8 @@ struct Attention {
 impl Attention {
     fn new(dim: usize, num_heads: usize, vb: VarBuilder) -> Result<Self> {
         Ok(Attention {
-            qkv: candle_nn::linear(dim, 3 * dim, vb.pp("qkv"))?,
-            proj: candle_nn::linear(dim, dim, vb.pp("proj"))?,
+            qkv: linear(dim, 3 * dim, vb.pp("qkv"))?,
+            proj: linear(dim, dim, vb.pp("proj"))?,
             num_heads,
             head_dim: dim / num_heads,
         })
@@ -123,8 +125,8 @@ impl Block {
             ls1: scale("ls1")?,
             norm2: candle_nn::layer_norm(d.embed_dim, ln, vb.pp("norm2"))?,
             mlp: Mlp {
-                fc1: candle_nn::linear(d.embed_dim, d.mlp_hidden, vb.pp("mlp").pp("fc1"))?,
-                fc2: candle_nn::linear(d.mlp_hidden, d.embed_dim, vb.pp("mlp").pp("fc2"))?,
+                fc1: linear(d.embed_dim, d.mlp_hidden, vb.pp("mlp").pp("fc1"))?,
+                fc2: linear(d.mlp_hidden, d.embed_dim, vb.pp("mlp").pp("fc2"))?,
             },
             ls2: scale("ls2")?,
         })

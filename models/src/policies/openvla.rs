@@ -26,7 +26,9 @@ use std::collections::{BTreeMap, HashMap};
 use std::path::{Path, PathBuf};
 
 use candle_core::{D, DType, Device, Module, Tensor};
-use candle_nn::{LayerNorm, LayerNormConfig, Linear, VarBuilder};
+use candle_nn::{LayerNorm, LayerNormConfig, VarBuilder};
+
+use crate::nn::linear::{Linear, linear};
 use serde::Deserialize;
 
 use crate::affordance::{self, A4aConfig, ResidualStats};
@@ -276,9 +278,9 @@ impl Projector {
     fn new(vision_dim: usize, llm_dim: usize, vb: VarBuilder) -> candle_core::Result<Self> {
         let hidden = 4 * vision_dim;
         Ok(Projector {
-            fc1: candle_nn::linear(vision_dim, hidden, vb.pp("fc1"))?,
-            fc2: candle_nn::linear(hidden, llm_dim, vb.pp("fc2"))?,
-            fc3: candle_nn::linear(llm_dim, llm_dim, vb.pp("fc3"))?,
+            fc1: linear(vision_dim, hidden, vb.pp("fc1"))?,
+            fc2: linear(hidden, llm_dim, vb.pp("fc2"))?,
+            fc3: linear(llm_dim, llm_dim, vb.pp("fc3"))?,
         })
     }
 }
@@ -386,13 +388,13 @@ impl L1RegressionActionHead {
                 let vb_f = vb_b.pp(i).pp("ffn");
                 Ok(MlpResNetBlock {
                     norm: candle_nn::layer_norm(hidden, ln, vb_f.pp(0))?,
-                    fc: candle_nn::linear(hidden, hidden, vb_f.pp(1))?,
+                    fc: linear(hidden, hidden, vb_f.pp(1))?,
                 })
             })
             .collect::<candle_core::Result<Vec<_>>>()?;
         Ok(L1RegressionActionHead {
             layer_norm1: candle_nn::layer_norm(input_dim, ln, vb.pp("layer_norm1"))?,
-            fc1: candle_nn::linear(input_dim, hidden, vb.pp("fc1"))?,
+            fc1: linear(input_dim, hidden, vb.pp("fc1"))?,
             blocks,
             layer_norm2: candle_nn::layer_norm(hidden, ln, vb.pp("layer_norm2"))?,
             fc2: Linear::new(fc2_w, Some(vb.pp("fc2").get(action_dim, "bias")?)),
@@ -439,7 +441,7 @@ impl ProprioProjector {
         }
         Ok(ProprioProjector {
             fc1: Linear::new(w1, Some(vb.pp("fc1").get(llm_dim, "bias")?)),
-            fc2: candle_nn::linear(llm_dim, llm_dim, vb.pp("fc2"))?,
+            fc2: linear(llm_dim, llm_dim, vb.pp("fc2"))?,
             proprio_dim,
         })
     }
@@ -455,7 +457,7 @@ impl ProprioProjector {
     pub fn rounded_to_bf16(self) -> candle_core::Result<Self> {
         let round = |t: &Tensor| t.to_dtype(DType::BF16)?.to_dtype(t.dtype());
         let linear = |l: &Linear| -> candle_core::Result<Linear> {
-            Ok(Linear::new(round(l.weight())?, l.bias().map(round).transpose()?))
+            Ok(Linear::new(round(&l.weight()?)?, l.bias().map(round).transpose()?))
         };
         Ok(ProprioProjector { fc1: linear(&self.fc1)?, fc2: linear(&self.fc2)?, proprio_dim: self.proprio_dim })
     }

@@ -22,7 +22,9 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
 use candle_core::{DType, Device, Module, Tensor};
-use candle_nn::{Linear, VarBuilder, linear};
+use candle_nn::VarBuilder;
+
+use crate::nn::linear::{Linear, linear};
 use serde::{Deserialize, Deserializer};
 
 use super::lerobot::{Normalizer, POSTPROCESSOR_FILE, PREPROCESSOR_FILE, Pipeline};

@@ -1,0 +1,483 @@
+//! The CPU GEMM behind every BF16 [`Linear`](super::linear::Linear): `y = x · Wᵀ (+ b)` with the
+//! weight packed once at load time and the kernel chosen at run time from `cpuid`.
+//!
+//! candle 0.11 has no BF16 GEMM on the CPU: it widens both whole operands to F32 on every call
+//! (for a 7B decoder that is the whole model, per generated token) and rounds the product back.
+//! Here the packed weight stays BF16 (no F32 copy): panels of [`NR`] output columns, each a run of
+//! K/2 blocks of `NR × 2` values, the two consecutive K values of one column side by side. That
+//! is the operand layout of `vdpbf16ps` (one 512-bit register holds 16 columns × one K pair), and
+//! it widens to F32 in registers with one shift and one mask, so both kernels read the same bytes:
+//! - [`GemmPath::Avx512Bf16`]: BF16 × BF16 products accumulated in F32 (`vdpbf16ps`);
+//! - [`GemmPath::Avx512`]: the weight widened per register tile, the activations once per cache
+//!   block, F32 FMAs (AVX-512F hosts without BF16 arithmetic);
+//! - [`GemmPath::Portable`]: candle's own matmul (any other CPU, and every non-BF16 weight).
+//!
+//! Sums stay F32 through K and are rounded to BF16 once; the bias is then added in BF16 (a second
+//! rounding), which is what the references' BF16 `nn.Linear` computes: fusing it before the one
+//! rounding moved OpenVLA's tiny BF16 fixture further from its reference (14 of 21 action tokens
+//! agreed instead of 18). Blocking: each thread owns a range of column panels; over it, row blocks of
+//! [`MC`] rows and K blocks of [`KC`] values keep the activation block in L2 and the panel slice
+//! in L1; the register tile is [`MR`] rows × [`NR`] columns (16 accumulators). Measured on the
+//! CPUs here in `docs/benchmarks.md` (`cargo run --release -p a4a-models --example gemm_bench`).
+//!
+//! `A4A_GEMM=auto|avx512bf16|avx512|portable` overrides the choice (a path the CPU cannot run is
+//! refused with a warning and `auto` is used).
+
+use std::sync::{Arc, OnceLock};
+
+#[cfg(target_arch = "x86_64")]
+mod x86;
+
+/// Output columns per packed panel (two 512-bit registers of F32).
+pub const NR: usize = 32;
+/// Rows per register tile.
+pub const MR: usize = 8;
+/// Rows per cache block.
+const MC: usize = 128;
+/// K values per cache block (even).
+const KC: usize = 512;
+
+/// The kernel BF16 linear layers run on.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum GemmPath {
+    /// `vdpbf16ps`: AVX-512 with the BF16 extension (Zen 4 and later, Cooper Lake, Sapphire
+    /// Rapids and later).
+    Avx512Bf16,
+    /// AVX-512F: BF16 weights widened to F32 per register tile (Skylake-SP, Ice Lake).
+    Avx512,
+    /// candle's matmul: both operands widened whole to F32 on every call.
+    Portable,
+}
+
+impl GemmPath {
+    /// The name `A4A_GEMM` takes and the logs print.
+    pub fn name(self) -> &'static str {
+        match self {
+            GemmPath::Avx512Bf16 => "avx512bf16",
+            GemmPath::Avx512 => "avx512",
+            GemmPath::Portable => "portable",
+        }
+    }
+
+    /// Whether this CPU can run the path.
+    pub fn supported(self) -> bool {
+        match self {
+            GemmPath::Portable => true,
+            #[cfg(target_arch = "x86_64")]
+            GemmPath::Avx512Bf16 => {
+                std::is_x86_feature_detected!("avx512f") && std::is_x86_feature_detected!("avx512bf16")
+            }
+            #[cfg(target_arch = "x86_64")]
+            GemmPath::Avx512 => std::is_x86_feature_detected!("avx512f"),
+            #[cfg(not(target_arch = "x86_64"))]
+            _ => false,
+        }
+    }
+
+    /// The fastest path this CPU can run.
+    pub fn detect() -> GemmPath {
+        [GemmPath::Avx512Bf16, GemmPath::Avx512].into_iter().find(|p| p.supported()).unwrap_or(GemmPath::Portable)
+    }
+
+    /// Every path this CPU can run, fastest first.
+    pub fn available() -> Vec<GemmPath> {
+        [GemmPath::Avx512Bf16, GemmPath::Avx512, GemmPath::Portable].into_iter().filter(|p| p.supported()).collect()
+    }
+}
+
+/// The path of this process: `A4A_GEMM` if set and runnable, else [`GemmPath::detect`]. Read
+/// once.
+pub fn path() -> GemmPath {
+    static PATH: OnceLock<GemmPath> = OnceLock::new();
+    *PATH.get_or_init(|| {
+        let detected = GemmPath::detect();
+        let Ok(asked) = std::env::var("A4A_GEMM") else { return detected };
+        let chosen = match asked.trim().to_ascii_lowercase().as_str() {
+            "" | "auto" => return detected,
+            "avx512bf16" => GemmPath::Avx512Bf16,
+            "avx512" => GemmPath::Avx512,
+            "portable" => GemmPath::Portable,
+            other => {
+                tracing::warn!(A4A_GEMM = other, "unknown GEMM path (auto, avx512bf16, avx512, portable); using auto");
+                return detected;
+            }
+        };
+        if chosen.supported() {
+            chosen
+        } else {
+            tracing::warn!(A4A_GEMM = chosen.name(), "this CPU cannot run the GEMM path asked for; using auto");
+            detected
+        }
+    })
+}
+
+/// The CPU model, the features that decide the path, and the path taken, in one line for the
+/// startup log and every benchmark (hosts of one machine kind differ).
+pub fn describe() -> String {
+    format!("cpu: {}; features: {}; gemm: {}", cpu_model(), cpu_features(), path().name())
+}
+
+/// The CPU's brand string (`cpuid` leaves 0x8000_0002..4), or the architecture's name.
+pub fn cpu_model() -> String {
+    #[cfg(target_arch = "x86_64")]
+    {
+        use std::arch::x86_64::__cpuid;
+        #[allow(unused_unsafe)]
+        let max = unsafe { __cpuid(0x8000_0000) }.eax;
+        if max >= 0x8000_0004 {
+            let mut bytes = Vec::with_capacity(48);
+            for leaf in 0x8000_0002u32..=0x8000_0004 {
+                #[allow(unused_unsafe)]
+                let r = unsafe { __cpuid(leaf) };
+                for v in [r.eax, r.ebx, r.ecx, r.edx] {
+                    bytes.extend_from_slice(&v.to_le_bytes());
+                }
+            }
+            let s = String::from_utf8_lossy(&bytes).trim_matches(char::from(0)).trim().to_string();
+            if !s.is_empty() {
+                return s;
+            }
+        }
+    }
+    std::env::consts::ARCH.to_string()
+}
+
+/// The SIMD features that decide the GEMM path, present or absent.
+pub fn cpu_features() -> String {
+    #[cfg(target_arch = "x86_64")]
+    {
+        let mut out = Vec::new();
+        macro_rules! feature {
+            ($f:tt) => {
+                out.push(if std::is_x86_feature_detected!($f) { $f.to_string() } else { format!("no-{}", $f) });
+            };
+        }
+        feature!("avx2");
+        feature!("fma");
+        feature!("avx512f");
+        feature!("avx512bf16");
+        // AMX is read from the kernel's flags: it also needs the OS to grant the tile state.
+        let amx = std::fs::read_to_string("/proc/cpuinfo")
+            .map(|s| s.lines().any(|l| l.starts_with("flags") && l.split_whitespace().any(|f| f == "amx_bf16")))
+            .unwrap_or(false);
+        out.push(if amx { "amx-bf16 (unused: no AMX kernel yet)".into() } else { "no-amx-bf16".into() });
+        out.join(" ")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        String::from("(not x86-64)")
+    }
+}
+
+/// A `(n, k)` BF16 weight (`nn.Linear` layout) packed for [`PackedBf16::matmul`], with its bias
+/// in F32.
+pub struct PackedBf16 {
+    n: usize,
+    k: usize,
+    /// K rounded up to even.
+    kp2: usize,
+    data: Vec<u16>,
+    bias: Option<Vec<f32>>,
+}
+
+impl std::fmt::Debug for PackedBf16 {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "PackedBf16({}×{}, bias: {})", self.n, self.k, self.bias.is_some())
+    }
+}
+
+impl PackedBf16 {
+    /// Packs the row-major `(n, k)` BF16 bits of `w`; `bias` (n values, BF16-exact) is added to
+    /// each rounded output and rounded again. Panels are packed in parallel (a 3B model packs in a
+    /// few seconds).
+    pub fn pack(w: &[u16], n: usize, k: usize, bias: Option<Vec<f32>>) -> Arc<PackedBf16> {
+        assert_eq!(w.len(), n * k, "a weight of {n}×{k} needs {} values", n * k);
+        if let Some(b) = &bias {
+            assert_eq!(b.len(), n, "a bias of {n} outputs");
+        }
+        let kp2 = k.next_multiple_of(2);
+        let panels = n.div_ceil(NR);
+        let mut data = vec![0u16; panels * kp2 * NR];
+        let pack_panel = |p: usize, panel: &mut [u16]| {
+            for j in 0..NR.min(n - p * NR) {
+                let row = &w[(p * NR + j) * k..(p * NR + j + 1) * k];
+                for (kk, &v) in row.iter().enumerate() {
+                    panel[(kk / 2) * 2 * NR + j * 2 + (kk & 1)] = v;
+                }
+            }
+        };
+        if panels > 0 && kp2 > 0 {
+            let threads = candle_core::utils::get_num_threads().clamp(1, panels);
+            let per = panels.div_ceil(threads);
+            std::thread::scope(|s| {
+                for (c, chunk) in data.chunks_mut(per * kp2 * NR).enumerate() {
+                    let pack_panel = &pack_panel;
+                    s.spawn(move || {
+                        for (i, panel) in chunk.chunks_mut(kp2 * NR).enumerate() {
+                            pack_panel(c * per + i, panel);
+                        }
+                    });
+                }
+            });
+        }
+        Arc::new(PackedBf16 { n, k, kp2, data, bias })
+    }
+
+    /// Output features.
+    pub fn n(&self) -> usize {
+        self.n
+    }
+
+    /// Input features.
+    pub fn k(&self) -> usize {
+        self.k
+    }
+
+    /// Bytes held (the packed weight, padded to whole panels, and the bias).
+    pub fn bytes(&self) -> usize {
+        self.data.len() * 2 + self.bias.as_ref().map_or(0, |b| b.len() * 4)
+    }
+
+    /// The row-major `(n, k)` BF16 bits back.
+    pub fn unpack(&self) -> Vec<u16> {
+        let (n, k, kp2) = (self.n, self.k, self.kp2);
+        let mut w = vec![0u16; n * k];
+        for r in 0..n {
+            let panel = &self.data[(r / NR) * kp2 * NR..];
+            let j = r % NR;
+            for kk in 0..k {
+                w[r * k + kk] = panel[(kk / 2) * 2 * NR + j * 2 + (kk & 1)];
+            }
+        }
+        w
+    }
+
+    /// The bias, if any.
+    pub fn bias(&self) -> Option<&[f32]> {
+        self.bias.as_deref()
+    }
+
+    /// `out (m, n) = a (m, k) · Wᵀ + b`, BF16 bits in and out, split over `threads` threads.
+    ///
+    /// # Panics
+    /// When `path` is [`GemmPath::Portable`] or not supported by this CPU (callers check
+    /// [`GemmPath::supported`]), or on a length mismatch.
+    pub fn matmul(&self, path: GemmPath, a: &[u16], m: usize, out: &mut [u16], threads: usize) {
+        assert!(path != GemmPath::Portable && path.supported(), "the {} GEMM cannot run here", path.name());
+        let (n, k) = (self.n, self.k);
+        assert_eq!(a.len(), m * k, "an input of {m}×{k}");
+        assert_eq!(out.len(), m * n, "an output of {m}×{n}");
+        if m == 0 || n == 0 {
+            return;
+        }
+        // An odd K reads its last value as a pair: give every row a zero after it.
+        let padded;
+        let (a, lda) = if k % 2 == 1 {
+            let mut p = vec![0u16; m * (k + 1)];
+            for r in 0..m {
+                p[r * (k + 1)..r * (k + 1) + k].copy_from_slice(&a[r * k..(r + 1) * k]);
+            }
+            padded = p;
+            (&padded[..], k + 1)
+        } else {
+            (a, k)
+        };
+        let panels = n.div_ceil(NR);
+        let threads = threads.clamp(1, panels);
+        let per = panels.div_ceil(threads);
+        let out = OutPtr(out.as_mut_ptr());
+        let run = |t: usize| {
+            let (p0, p1) = (t * per, ((t + 1) * per).min(panels));
+            if p0 < p1 {
+                // SAFETY: the thread writes only the columns of its own panels, the path is
+                // supported (asserted above), and `out` holds m × n values.
+                unsafe { self.run_panels(path, a, lda, m, p0..p1, out) }
+            }
+        };
+        if threads == 1 {
+            run(0);
+        } else {
+            // rayon's pool (the one candle's own kernels use): no thread start per product,
+            // which the many small products of a denoising step would feel.
+            rayon::scope(|s| {
+                for t in 1..threads {
+                    let run = &run;
+                    s.spawn(move |_| run(t));
+                }
+                run(0);
+            });
+        }
+    }
+
+    /// Columns of panels `panels` of the product, every row.
+    ///
+    /// # Safety
+    /// `out` points at `m × n` values of which no other thread writes these columns; `path` is
+    /// supported by the CPU and is not [`GemmPath::Portable`]; `a` holds `m` rows `lda` apart of
+    /// `kp2` readable values.
+    unsafe fn run_panels(
+        &self,
+        path: GemmPath,
+        a: &[u16],
+        lda: usize,
+        m: usize,
+        panels: std::ops::Range<usize>,
+        out: OutPtr,
+    ) {
+        let (n, kp2) = (self.n, self.kp2);
+        let (p0, width) = (panels.start, panels.len() * NR);
+        let kblocks = kp2.div_ceil(KC);
+        // F32 partial sums of a row block between K blocks.
+        let mut partial = if kblocks > 1 { vec![0f32; MC.min(m) * width] } else { Vec::new() };
+        let mut widened = if path == GemmPath::Avx512 { vec![0f32; MC.min(m) * KC] } else { Vec::new() };
+        let mut tile = [[0f32; NR]; MR];
+        for r0 in (0..m).step_by(MC) {
+            let rows = MC.min(m - r0);
+            for kb in 0..kblocks {
+                let k0 = kb * KC;
+                let kc = KC.min(kp2 - k0);
+                if path == GemmPath::Avx512 {
+                    for r in 0..rows {
+                        let src = &a[(r0 + r) * lda + k0..(r0 + r) * lda + k0 + kc];
+                        for (d, &s) in widened[r * kc..(r + 1) * kc].iter_mut().zip(src) {
+                            *d = f32::from_bits((s as u32) << 16);
+                        }
+                    }
+                }
+                for p in panels.clone() {
+                    let panel = &self.data[p * kp2 * NR + k0 * NR..];
+                    let cols = NR.min(n - p * NR);
+                    for t0 in (0..rows).step_by(MR) {
+                        let tr = MR.min(rows - t0);
+                        for (i, row) in tile.iter_mut().enumerate().take(tr) {
+                            if kb == 0 {
+                                row.fill(0.0);
+                            } else {
+                                let off = (t0 + i) * width + (p - p0) * NR;
+                                row.copy_from_slice(&partial[off..off + NR]);
+                            }
+                        }
+                        // SAFETY: rows t0..t0+tr of the block hold kc values from k0; the panel
+                        // slice holds kc/2 pair blocks; the caller vouches for the path.
+                        #[cfg(target_arch = "x86_64")]
+                        unsafe {
+                            match path {
+                                GemmPath::Avx512Bf16 => {
+                                    let ap = a.as_ptr().add((r0 + t0) * lda + k0);
+                                    x86::dot_tile(tr, ap, lda, panel.as_ptr(), kc / 2, &mut tile)
+                                }
+                                GemmPath::Avx512 => {
+                                    let ap = widened.as_ptr().add(t0 * kc);
+                                    x86::widen_tile(tr, ap, kc, panel.as_ptr(), kc / 2, &mut tile)
+                                }
+                                GemmPath::Portable => unreachable!("checked by matmul"),
+                            }
+                        }
+                        #[cfg(not(target_arch = "x86_64"))]
+                        unreachable!("no packed GEMM path off x86-64");
+                        if kb + 1 == kblocks {
+                            for (i, row) in tile.iter().enumerate().take(tr) {
+                                // SAFETY: row r0+t0+i < m, columns p·NR..p·NR+cols < n are this
+                                // thread's.
+                                let dst = unsafe {
+                                    std::slice::from_raw_parts_mut(out.0.add((r0 + t0 + i) * n + p * NR), cols)
+                                };
+                                let bias = self.bias.as_ref().map(|b| &b[p * NR..p * NR + cols]);
+                                round_into(dst, &row[..cols], bias);
+                            }
+                        } else {
+                            for (i, row) in tile.iter().enumerate().take(tr) {
+                                let off = (t0 + i) * width + (p - p0) * NR;
+                                partial[off..off + NR].copy_from_slice(row);
+                            }
+                        }
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// F32 sums to BF16 bits, round to nearest even (NaN stays NaN), then the bias added in BF16
+/// (a second rounding), as the references' BF16 `nn.Linear` does.
+fn round_into(dst: &mut [u16], src: &[f32], bias: Option<&[f32]>) {
+    match bias {
+        None => {
+            for (d, &v) in dst.iter_mut().zip(src) {
+                *d = half::bf16::from_f32(v).to_bits();
+            }
+        }
+        Some(bias) => {
+            for ((d, &v), &b) in dst.iter_mut().zip(src).zip(bias) {
+                *d = half::bf16::from_f32(half::bf16::from_f32(v).to_f32() + b).to_bits();
+            }
+        }
+    }
+}
+
+#[derive(Clone, Copy)]
+struct OutPtr(*mut u16);
+// SAFETY: the threads of one product write disjoint columns (see `PackedBf16::matmul`).
+unsafe impl Send for OutPtr {}
+unsafe impl Sync for OutPtr {}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn bf16_values(n: usize, seed: u64) -> Vec<u16> {
+        let mut s = seed;
+        (0..n)
+            .map(|_| {
+                s = s.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+                let f = ((s >> 40) as f32 / (1u64 << 24) as f32) - 0.5;
+                half::bf16::from_f32(f).to_bits()
+            })
+            .collect()
+    }
+
+    fn widen(v: &[u16]) -> Vec<f64> {
+        v.iter().map(|&b| f32::from_bits((b as u32) << 16) as f64).collect()
+    }
+
+    #[test]
+    fn pack_round_trips_and_every_path_matches_f64_within_one_rounding() {
+        // Shapes cross every edge: odd K, K across several K blocks, rows across tiles and row
+        // blocks, columns across partial panels, one and two threads.
+        for &(m, n, k) in &[(1, 1, 1), (3, 33, 7), (9, 70, 1030), (17, 64, 2), (130, 40, 600), (2, 5, 1025)] {
+            let (a, w) = (bf16_values(m * k, 1), bf16_values(n * k, 2));
+            let bias: Vec<f32> = (0..n).map(|i| i as f32 * 0.01 - 0.1).collect();
+            let packed = PackedBf16::pack(&w, n, k, Some(bias.clone()));
+            assert_eq!(packed.unpack(), w);
+            let (af, wf) = (widen(&a), widen(&w));
+            for path in GemmPath::available().into_iter().filter(|&p| p != GemmPath::Portable) {
+                for threads in [1, 2] {
+                    let mut out = vec![0u16; m * n];
+                    packed.matmul(path, &a, m, &mut out, threads);
+                    for i in 0..m {
+                        for j in 0..n {
+                            let want: f64 =
+                                (0..k).map(|kk| af[i * k + kk] * wf[j * k + kk]).sum::<f64>() + bias[j] as f64;
+                            let got = f32::from_bits((out[i * n + j] as u32) << 16) as f64;
+                            // Two BF16 roundings (2⁻⁸ relative each) plus F32 summation.
+                            let tol = (want.abs() + bias[j].abs() as f64) * 2f64.powi(-7) + 1e-5 * (k as f64).sqrt();
+                            assert!(
+                                (got - want).abs() <= tol,
+                                "{} {m}×{n}×{k} threads {threads} at ({i},{j}): {got} vs {want}",
+                                path.name()
+                            );
+                        }
+                    }
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn a_path_the_cpu_cannot_run_is_never_chosen() {
+        assert!(path().supported());
+        assert!(GemmPath::detect().supported());
+        assert_eq!(GemmPath::available().last(), Some(&GemmPath::Portable));
+        assert!(describe().contains(path().name()));
+    }
+}
