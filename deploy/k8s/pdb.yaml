@@ -1,0 +1,12 @@
+# Voluntary evictions (node drains, upgrades) take one replica at a time.
+apiVersion: policy/v1
+kind: PodDisruptionBudget
+metadata:
+  name: a4a
+  labels:
+    app.kubernetes.io/name: a4a
+spec:
+  maxUnavailable: 1
+  selector:
+    matchLabels:
+      app.kubernetes.io/name: a4a
