@@ -119,6 +119,9 @@ def test_task_ranges_and_replan_steps():
         with pytest.raises(ValueError):
             conv.parse_tasks(bad, 10)
     assert conv.family_key("FAMILY_PI05") == "pi05"
+    assert conv.suite_unnorm_key("libero_object", ["bridge_orig", "libero_object_no_noops"]) == "libero_object_no_noops"
+    assert conv.suite_unnorm_key("libero_goal", ["libero_goal", "libero_goal_no_noops"]) == "libero_goal"
+    assert conv.suite_unnorm_key("libero_10", ["bridge_orig"]) == ""
     assert conv.resolve_replan_steps("pi0", 50, None) == 5
     assert conv.resolve_replan_steps("openvla", 1, None) == 1
     assert conv.resolve_replan_steps("openvla_oft", 8, None) == 8
@@ -222,6 +225,7 @@ def test_episode_follows_the_protocol():
     assert record["task_id"] == 3 and record["episode"] == 4
     assert record["success"] is False and record["steps"] == 12 and record["queries"] == 3
     assert record["round_trip_ms"] == [2.5] * 3 and record["server_ms"] == [1.5] * 3
+    assert len(record["image_sha1"]) == 3 and len(set(record["image_sha1"])) == 3  # the scene changed between queries
     want_travel = sum(0.01 * math.hypot(a[0], a[1]) for a in policy_actions)
     assert record["eef_travel_m"] == pytest.approx(want_travel, abs=1e-6)
     assert frames == []

@@ -17,6 +17,12 @@ def _libero_parser(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--server", default="127.0.0.1:50051", help="a4a gRPC endpoint, host:port (default %(default)s)")
     p.add_argument("--token", default=None, help="bearer token, if the server requires one")
+    p.add_argument(
+        "--unnorm-key",
+        default="",
+        help="dataset statistics of multi-dataset models (GetModel: unnorm_keys; OpenVLA's LIBERO fine-tunes: "
+        "libero_object_no_noops, ...; default: the model's default key)",
+    )
     p.add_argument("--model", default="", help="model name (default: the server's first action model)")
     p.add_argument("--suite", default="libero_object", help="LIBERO suite (default %(default)s)")
     p.add_argument("--tasks", default="all", help='task ids, e.g. "0,3,5-7" (default: all tasks of the suite)')

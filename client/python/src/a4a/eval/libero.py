@@ -179,6 +179,15 @@ def model_images(
     return out
 
 
+def suite_unnorm_key(suite: str, unnorm_keys: Sequence[str]) -> str:
+    """The statistics a multi-dataset checkpoint should use for ``suite``, as OpenVLA's LIBERO
+    evaluation picks them: the suite's name, else ``<suite>_no_noops``; "" when it has neither."""
+    for key in (suite, f"{suite}_no_noops"):
+        if key in unnorm_keys:
+            return key
+    return ""
+
+
 def parse_tasks(spec: str | None, num_tasks: int) -> list[int]:
     """Task ids from ``"0,3,5-7"`` (all tasks for ``None`` or ``"all"``), sorted and unique."""
     if spec is None or spec.strip() in ("", "all"):

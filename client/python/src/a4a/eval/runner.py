@@ -8,7 +8,9 @@ and its batcher can group their requests, as with real robots.
 
 from __future__ import annotations
 
+import hashlib
 import multiprocessing as mp
+import queue
 import sys
 import time
 import traceback
@@ -68,6 +70,16 @@ def _frame(obs: dict[str, Any]) -> np.ndarray:
     return np.concatenate([conv.rotate180(np.asarray(obs[conv.AGENTVIEW])), conv.rotate180(np.asarray(obs[conv.WRIST]))], axis=1)
 
 
+def _digest(images: dict[str, np.ndarray]) -> str:
+    """A short hash of one query's images (in camera order): runs are comparable across machines
+    and rendering modes, since the pinned stack renders deterministically."""
+    h = hashlib.sha1()
+    for name in sorted(images):
+        h.update(name.encode())
+        h.update(np.ascontiguousarray(images[name]).tobytes())
+    return h.hexdigest()[:12]
+
+
 def run_episode(
     env: Env, policy: Policy, prompt: str, init_state: np.ndarray, settings: Settings, *, task_id: int = 0, episode: int = 0
 ) -> tuple[dict[str, Any], list[np.ndarray]]:
@@ -90,6 +102,7 @@ def run_episode(
     plan: deque[list[float]] = deque()
     round_trip_ms: list[float] = []
     server_ms: list[float] = []
+    image_sha1: list[str] = []
     eef = np.asarray(obs["robot0_eef_pos"], dtype=np.float64).copy()
     travel = 0.0
     action_abs = 0.0
@@ -99,6 +112,7 @@ def run_episode(
         if not plan:
             images = conv.model_images(obs, settings.cameras, settings.sizes, settings.resize)
             state = conv.compose_state(obs)
+            image_sha1.append(_digest(images))
             actions, rt, srv = policy(images, state, prompt, query_seed(settings, task_id, episode, len(round_trip_ms)))
             actions = np.asarray(actions)
             if actions.ndim != 2 or actions.shape[0] < settings.replan_steps:
@@ -131,6 +145,7 @@ def run_episode(
         "mean_abs_action": round(action_abs / steps, 6) if steps else 0.0,
         "round_trip_ms": round_trip_ms,
         "server_ms": server_ms,
+        "image_sha1": image_sha1,
         "wall_s": round(time.perf_counter() - t_start, 3),
     }
     return record, frames
@@ -139,10 +154,11 @@ def run_episode(
 class ServerPolicy:
     """The a4a server as a LIBERO policy: one ``Predict`` per query."""
 
-    def __init__(self, endpoint: str, model: str, *, token: str | None = None, timeout: float = 120.0):
+    def __init__(self, endpoint: str, model: str, *, token: str | None = None, timeout: float = 120.0, unnorm_key: str = ""):
         from a4a import Client
 
         self.model = model
+        self.unnorm_key = unnorm_key
         self.client = Client(endpoint, token=token, timeout=timeout)
 
     def __call__(self, images: dict, state: np.ndarray, prompt: str, seed: int | None) -> tuple[np.ndarray, float, float | None]:
@@ -152,7 +168,7 @@ class ServerPolicy:
         for attempt in range(RETRIES):
             t0 = time.perf_counter()
             try:
-                chunk = self.client.predict(self.model, obs, seed=seed)
+                chunk = self.client.predict(self.model, obs, seed=seed, unnorm_key=self.unnorm_key)
             except (errors.ResourceExhausted, errors.Unavailable):
                 if attempt == RETRIES - 1:
                     raise
@@ -174,6 +190,7 @@ class Job:
     model: str
     token: str | None
     timeout: float
+    unnorm_key: str
     suite: str
     resolution: int
     settings: Settings
@@ -193,7 +210,7 @@ def _worker(worker: int, job: Job, todo: Any, done: Any) -> None:
     init_states = None
     try:
         suite = Suite(job.suite)
-        policy = ServerPolicy(job.endpoint, job.model, token=job.token, timeout=job.timeout)
+        policy = ServerPolicy(job.endpoint, job.model, token=job.token, timeout=job.timeout, unnorm_key=job.unnorm_key)
         while True:
             item = todo.get()
             if item is None:
@@ -245,10 +262,19 @@ def run_parallel(job: Job, pending: list[tuple[int, int]], num_envs: int, on_rec
     for w in workers:
         w.start()
     errors = 0
-    alive = len(workers)
+    exited: set[int] = set()
     try:
-        while alive:
-            kind, worker, payload = done.get()
+        while len(exited) < len(workers):
+            try:
+                kind, worker, payload = done.get(timeout=5)
+            except queue.Empty:
+                # A process killed outright (out of memory, a crash in native code) says nothing.
+                for i, w in enumerate(workers):
+                    if i not in exited and not w.is_alive() and w.exitcode not in (None, 0):
+                        exited.add(i)
+                        errors += 1
+                        log(f"worker {i} died with exit code {w.exitcode}; its episode is not recorded")
+                continue
             if kind == "done":
                 on_record(payload)
             elif kind == "error":
@@ -258,7 +284,7 @@ def run_parallel(job: Job, pending: list[tuple[int, int]], num_envs: int, on_rec
                 errors += 1
                 log(f"worker {worker} stopped:\n{payload['error']}")
             elif kind == "exit":
-                alive -= 1
+                exited.add(worker)
     except KeyboardInterrupt:
         # Finished episodes are already on disk; the ones running are lost and rerun next time.
         for w in workers:
@@ -303,6 +329,9 @@ def evaluate(args: Any, log: Callable[[str], None] = lambda s: print(s, file=sys
     replan = conv.resolve_replan_steps(family, int(info.chunk_size), args.replan_steps)
     gripper = args.gripper if args.gripper != "auto" else conv.GRIPPER_MODE.get(family, "raw")
     resize = args.resize if args.resize != "auto" else conv.RESIZE_MODE.get(family, "none")
+    unnorm_key = args.unnorm_key or conv.suite_unnorm_key(args.suite, list(info.unnorm_keys)) or info.default_unnorm_key
+    if unnorm_key and info.unnorm_keys and unnorm_key not in info.unnorm_keys:
+        raise SystemExit(f"model {model!r} has no statistics {unnorm_key!r} (it has {', '.join(info.unnorm_keys)})")
     max_steps = args.max_steps or conv.MAX_STEPS.get(args.suite)
     if not max_steps:
         raise SystemExit(f"no default step budget for suite {args.suite!r}: pass --max-steps")
@@ -328,7 +357,14 @@ def evaluate(args: Any, log: Callable[[str], None] = lambda s: print(s, file=sys
         render_every_step=args.render == "every-step",
     )
     identity = {k: v for k, v in asdict(settings).items() if k not in ("record_video", "render_every_step")}
-    identity.update(model=model, model_version=info.version, suite=args.suite, resolution=args.resolution, wait_steps=conv.NUM_STEPS_WAIT)
+    identity.update(
+        model=model,
+        model_version=info.version,
+        unnorm_key=unnorm_key,
+        suite=args.suite,
+        resolution=args.resolution,
+        wait_steps=conv.NUM_STEPS_WAIT,
+    )
     fingerprint = config_fingerprint(identity)
     out = Path(args.out)
     store = ResultStore(out / "episodes.jsonl", fingerprint)
@@ -370,6 +406,7 @@ def evaluate(args: Any, log: Callable[[str], None] = lambda s: print(s, file=sys
             model=model,
             token=args.token,
             timeout=args.timeout,
+            unnorm_key=unnorm_key,
             suite=args.suite,
             resolution=args.resolution,
             settings=settings,
