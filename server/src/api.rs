@@ -8,6 +8,7 @@
 //! cameras checked and their pixels summed from the JPEG/PNG headers before any is decoded.
 
 use std::io::Cursor;
+use std::sync::Arc;
 use std::time::Duration;
 
 use a4a_models::policy::{MAX_NUM_STEPS, check_finite, echo};
@@ -18,6 +19,7 @@ use a4a_models::{
 use a4a_proto::v1 as pb;
 use image::{DynamicImage, ImageDecoder, ImageFormat, ImageReader};
 
+use crate::budget::PixelBudget;
 use crate::error::ServeError;
 
 /// Bytes per pixel of the decoded images (RGB8).
@@ -29,6 +31,9 @@ pub const DEFAULT_MAX_IMAGE_PIXELS: u64 = 4096 * 4096;
 /// Default largest sum of pixels over one request's images: one largest image's worth, which
 /// bounds a request's decoding and resizing time whatever its image count.
 pub const DEFAULT_MAX_REQUEST_PIXELS: u64 = 4096 * 4096;
+/// Default decoded pixels per model and second: four largest requests' worth (a robot at 30 Hz
+/// with two 256² cameras uses 4 M).
+pub const DEFAULT_MAX_PIXELS_PER_SECOND: u64 = 4 * DEFAULT_MAX_REQUEST_PIXELS;
 /// Default most images per request, history included.
 pub const DEFAULT_MAX_IMAGES: usize = 16;
 /// Default longest instruction, bytes (hundreds of prompt tokens; tokenising it takes
@@ -46,6 +51,8 @@ pub struct RequestLimits {
     pub max_image_pixels: u64,
     /// Largest sum of width × height over one request's images, history included.
     pub max_request_pixels: u64,
+    /// Decoded pixels per model and second, charged from the headers before decoding.
+    pub max_pixels_per_second: u64,
     /// Most images in one request, history included.
     pub max_images: usize,
     /// Longest instruction, UTF-8 bytes, checked before tokenising.
@@ -61,6 +68,7 @@ impl Default for RequestLimits {
         RequestLimits {
             max_image_pixels: DEFAULT_MAX_IMAGE_PIXELS,
             max_request_pixels: DEFAULT_MAX_REQUEST_PIXELS,
+            max_pixels_per_second: DEFAULT_MAX_PIXELS_PER_SECOND,
             max_images: DEFAULT_MAX_IMAGES,
             max_instruction_bytes: DEFAULT_MAX_INSTRUCTION_BYTES,
             max_num_steps: None,
@@ -76,6 +84,7 @@ impl RequestLimits {
         let zero = [
             ("--max-image-pixels", self.max_image_pixels == 0),
             ("--max-request-pixels", self.max_request_pixels == 0),
+            ("--max-pixels-per-second", self.max_pixels_per_second == 0),
             ("--max-images", self.max_images == 0),
             ("--max-instruction-bytes", self.max_instruction_bytes == 0),
             ("--max-num-steps", self.max_num_steps == Some(0)),
@@ -92,7 +101,7 @@ impl RequestLimits {
 }
 
 /// The limits of one model: the server's, plus what the model itself bounds.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone)]
 pub struct ModelLimits {
     /// The server-wide limits.
     pub server: RequestLimits,
@@ -104,6 +113,8 @@ pub struct ModelLimits {
     pub num_steps: Option<usize>,
     /// Query points per request, for stage-one models.
     pub points: Option<usize>,
+    /// The model's decoded-pixel budget; `None` charges nothing (offline conversion).
+    pub pixels: Option<(String, Arc<PixelBudget>)>,
 }
 
 impl ModelLimits {
@@ -119,7 +130,14 @@ impl ModelLimits {
             prompt: policy.prompt_limit(),
             num_steps,
             points: spec.affordance.as_ref().map(|a| a.num_points),
+            pixels: None,
         }
+    }
+
+    /// The same limits, charging `model`'s decoded pixels to `budget`.
+    pub fn with_budget(mut self, model: &str, budget: Arc<PixelBudget>) -> Self {
+        self.pixels = Some((model.to_string(), budget));
+        self
     }
 
     /// As `GetModel` reports them.
@@ -129,6 +147,7 @@ impl ModelLimits {
             max_message_bytes: self.server.max_message_bytes as u64,
             max_image_pixels: self.server.max_image_pixels,
             max_request_pixels: self.server.max_request_pixels,
+            max_pixels_per_second: self.server.max_pixels_per_second,
             max_images: u32_of(self.server.max_images),
             max_history_frames: u32_of(self.history_frames),
             max_instruction_bytes: self.server.max_instruction_bytes as u64,
@@ -262,6 +281,9 @@ pub fn observation(
                 ),
             ));
         }
+    }
+    if let (Some((model, budget)), Some(first)) = (&limits.pixels, pending.first()) {
+        budget.take(total, model, if pending.len() == 1 { &first.field } else { "observation.images" })?;
     }
     let mut current = Vec::new();
     let mut history: Vec<Frame> = states.into_iter().map(|state| Frame { images: Vec::new(), state }).collect();
@@ -628,7 +650,14 @@ mod tests {
     }
 
     fn model_limits() -> ModelLimits {
-        ModelLimits { server: limits(), history_frames: 0, prompt: None, num_steps: Some(10), points: None }
+        ModelLimits {
+            server: limits(),
+            history_frames: 0,
+            prompt: None,
+            num_steps: Some(10),
+            points: None,
+            pixels: None,
+        }
     }
 
     fn field_of(e: ServeError) -> String {

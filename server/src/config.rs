@@ -78,6 +78,10 @@ pub struct ServeArgs {
     /// before decoding).
     #[arg(long, env = "A4A_MAX_REQUEST_PIXELS", default_value_t = api::DEFAULT_MAX_REQUEST_PIXELS)]
     pub max_request_pixels: u64,
+    /// Decoded pixels per model and second (summed from the image headers, charged before
+    /// decoding; beyond it RESOURCE_EXHAUSTED with the time to retry).
+    #[arg(long, env = "A4A_MAX_PIXELS_PER_SECOND", default_value_t = api::DEFAULT_MAX_PIXELS_PER_SECOND)]
+    pub max_pixels_per_second: u64,
     /// Most images in one request, history included.
     #[arg(long, env = "A4A_MAX_IMAGES", default_value_t = api::DEFAULT_MAX_IMAGES)]
     pub max_images: usize,
@@ -419,6 +423,7 @@ impl ServeArgs {
         let limits = RequestLimits {
             max_image_pixels: self.max_image_pixels,
             max_request_pixels: self.max_request_pixels,
+            max_pixels_per_second: self.max_pixels_per_second,
             max_images: self.max_images,
             max_instruction_bytes: self.max_instruction_bytes,
             max_num_steps: self.max_num_steps,
@@ -645,6 +650,7 @@ mod tests {
             &["--max-message-bytes", "0"][..],
             &["--max-images", "0"],
             &["--max-request-pixels", "0"],
+            &["--max-pixels-per-second", "0"],
             &["--max-instruction-bytes", "0"],
             &["--max-num-steps", "0"],
             &["--max-num-steps", "1000000000"],

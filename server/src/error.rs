@@ -33,6 +33,14 @@ pub enum ServeError {
         /// Its queue capacity.
         capacity: usize,
     },
+    /// The model's decoded-pixel budget per second is spent (see [`crate::budget`]).
+    #[error("{field}: {message}")]
+    RateLimited {
+        /// The request field whose cost was refused.
+        field: String,
+        /// What was refused and when to retry.
+        message: String,
+    },
     /// The caller's deadline (`grpc-timeout`) passed before the request ran.
     #[error("deadline exceeded after {waited_ms} ms, before the model ran the request")]
     DeadlineExceeded {
@@ -64,7 +72,7 @@ impl ServeError {
                 PolicyError::Cancelled => Code::Cancelled,
             },
             ServeError::UnknownModel { .. } => Code::NotFound,
-            ServeError::Overloaded { .. } => Code::ResourceExhausted,
+            ServeError::Overloaded { .. } | ServeError::RateLimited { .. } => Code::ResourceExhausted,
             ServeError::DeadlineExceeded { .. } => Code::DeadlineExceeded,
             ServeError::Unavailable(_) => Code::Unavailable,
             ServeError::Unsupported(_) => Code::FailedPrecondition,
@@ -78,6 +86,7 @@ impl ServeError {
             ServeError::Policy(e) => e.error_type(),
             ServeError::UnknownModel { .. } => "unknown_model",
             ServeError::Overloaded { .. } => "overloaded",
+            ServeError::RateLimited { .. } => "rate_limited",
             ServeError::DeadlineExceeded { .. } => "deadline_exceeded",
             ServeError::Unavailable(_) => "unavailable",
             ServeError::Unsupported(_) => "unsupported",

@@ -8,6 +8,7 @@
 
 pub mod api;
 pub mod batcher;
+pub mod budget;
 pub mod config;
 pub mod embedded;
 pub mod error;

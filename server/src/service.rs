@@ -15,6 +15,7 @@ use tokio_util::sync::CancellationToken;
 use tonic::{Code, Status};
 
 use crate::api::{self, ModelLimits, RequestLimits, micros};
+use crate::budget::PixelBudgets;
 use crate::error::ServeError;
 use crate::fit;
 use crate::metrics;
@@ -42,6 +43,7 @@ pub struct PolicyApi {
 struct Inner {
     registry: Arc<Registry>,
     limits: RequestLimits,
+    pixels: Arc<PixelBudgets>,
     preprocess: Arc<Semaphore>,
     draining: CancellationToken,
     cancel_streams: CancellationToken,
@@ -58,8 +60,9 @@ impl PolicyApi {
         cancel_streams: CancellationToken,
     ) -> Self {
         let preprocess = Arc::new(Semaphore::new(preprocess_threads.max(1)));
+        let pixels = Arc::new(PixelBudgets::new(limits.max_pixels_per_second, limits.max_request_pixels));
         PolicyApi {
-            inner: Arc::new(Inner { registry, limits, preprocess, draining, cancel_streams }),
+            inner: Arc::new(Inner { registry, limits, pixels, preprocess, draining, cancel_streams }),
             sessions: Arc::new(Sessions::new(SessionLimits::default())),
         }
     }
@@ -75,6 +78,7 @@ impl PolicyApi {
         session::Context {
             registry: Arc::clone(&inner.registry),
             limits: inner.limits,
+            pixels: Arc::clone(&inner.pixels),
             preprocess: Arc::clone(&inner.preprocess),
             draining: inner.draining.clone(),
             cancel: inner.cancel_streams.clone(),
@@ -156,7 +160,7 @@ struct Admitted {
 impl Inner {
     /// The request limits of `model`.
     fn limits(&self, model: &Model) -> ModelLimits {
-        ModelLimits::new(model.policy.as_ref(), &self.limits)
+        ModelLimits::new(model.policy.as_ref(), &self.limits).with_budget(&model.name, self.pixels.of(&model.name))
     }
 
     /// `model`'s description with its request limits.

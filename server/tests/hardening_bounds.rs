@@ -230,6 +230,28 @@ async fn the_summed_pixels_of_a_request_are_bounded_from_the_headers() {
 }
 
 #[tokio::test]
+async fn decoded_pixels_per_model_and_second_are_bounded_before_decoding() {
+    // A bucket of one request's pixels per second: the first frame passes, the second (sent at
+    // once, with broken pixel data that a decode would report) is refused from its header, and
+    // another model's budget is its own.
+    let area = SIDE as u64 * SIDE as u64;
+    let limits_ = RequestLimits { max_request_pixels: area, max_pixels_per_second: area, ..Default::default() };
+    let (server, client, action, _) = double_server(ServerOptions { limits: limits_, ..Default::default() }).await;
+    client.predict("act", obs("first", 1, [0.0; 3])).await.expect("within the budget");
+    let flood = Observation::new().state(vec![0.0; 3]).png(FRONT, corrupt_png());
+    let s = status(client.predict("act", flood).await);
+    expect(&s, Code::ResourceExhausted, "observation.images[\"front\"]: model \"act\" decodes at most");
+    assert!(s.message().contains("retry in"), "{}", s.message());
+    assert_eq!(action.batches(), vec![vec!["first".to_string()]]);
+    let info = client.raw().get_model(pb::GetModelRequest { name: "act".into() }).await.unwrap().into_inner();
+    assert_eq!(info.limits.expect("limits").max_pixels_per_second, area);
+    // The bucket refills at its rate: a second later the model admits a frame again.
+    tokio::time::sleep(std::time::Duration::from_millis(1100)).await;
+    client.predict("act", obs("later", 1, [0.0; 3])).await.expect("refilled");
+    server.shutdown().await.unwrap();
+}
+
+#[tokio::test]
 async fn history_beyond_the_model_window_is_refused_before_decoding() {
     let (server, client, action, _) = double_server(ServerOptions::default()).await;
     let mut obs = obs("x", 1, [0.0; 3]);
@@ -273,6 +295,7 @@ async fn get_and_list_models_report_every_limit() {
         max_message_bytes: d.max_message_bytes as u64,
         max_image_pixels: d.max_image_pixels,
         max_request_pixels: d.max_request_pixels,
+        max_pixels_per_second: d.max_pixels_per_second,
         max_images: d.max_images as u32,
         max_history_frames: 0,
         max_instruction_bytes: d.max_instruction_bytes as u64,

@@ -27,6 +27,7 @@ use tokio_util::sync::CancellationToken;
 use tonic::{Status, Streaming};
 
 use crate::api::{self, ModelLimits, RequestLimits, micros};
+use crate::budget::PixelBudgets;
 use crate::error::ServeError;
 use crate::metrics;
 use crate::registry::{Model, Registry};
@@ -109,6 +110,8 @@ pub struct Context {
     pub registry: Arc<Registry>,
     /// Network-facing limits.
     pub limits: RequestLimits,
+    /// The decoded-pixel budgets shared with the unary calls.
+    pub pixels: Arc<PixelBudgets>,
     /// The preprocessing permits shared with the unary calls.
     pub preprocess: Arc<Semaphore>,
     /// Cancelled when the server starts draining.
@@ -459,7 +462,8 @@ impl SessionTask {
             _ => None,
         };
         let plan = self.state.plan(p.cursor, obs.chunk_id, obs.delay.map(|d| d as usize), continuation)?;
-        let limits = ModelLimits::new(model.policy.as_ref(), &self.ctx.limits);
+        let limits = ModelLimits::new(model.policy.as_ref(), &self.ctx.limits)
+            .with_budget(&model.name, self.ctx.pixels.of(&model.name));
         let mut observation = api::observation(obs.observation, model.policy.spec(), &limits)?;
         self.state.fill_history(&mut observation);
         let request = Request {
