@@ -244,11 +244,12 @@ impl Client {
         query: PointQuery,
         options: &AffordanceOptions,
     ) -> Result<Affordance> {
-        let mut request = tonic::Request::new(options.request(model, observation, query));
-        if let Some(t) = options.timeout {
-            request.set_timeout(t);
-        }
-        Affordance::from_proto(self.raw().predict_affordance(request).await?.into_inner())
+        let request = options.request(model, observation, query);
+        let call = |mut stub: crate::PolicyServiceClient<crate::Transport>,
+                    r: tonic::Request<pb::AffordanceRequest>| async move {
+            stub.predict_affordance(r).await
+        };
+        Affordance::from_proto(self.call_idempotent(request, options.timeout, call).await.result?)
     }
 }
 

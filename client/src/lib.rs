@@ -32,10 +32,24 @@
 //! let client = Client::connect_with("https://policy.lab:50051", &options).await?;
 //! # Ok(()) }
 //! ```
+//!
+//! Several replicas, with retries of the idempotent unary calls ([`RetryPolicy`]) and
+//! round-robin over the endpoints, leaving one out for a while after it answered UNAVAILABLE:
+//!
+//! ```no_run
+//! # async fn run() -> Result<(), a4a_client::ClientError> {
+//! use a4a_client::{Client, ConnectOptions, RetryPolicy};
+//! let options = ConnectOptions::new().retry(RetryPolicy::new(4));
+//! let client = Client::connect_many(["http://10.0.0.1:50051", "http://10.0.0.2:50051"], &options)?;
+//! let models = client.list_models().await?;
+//! # Ok(()) }
+//! ```
 
 use std::collections::VecDeque;
+use std::future::Future;
 use std::io::Cursor;
-use std::time::Duration;
+use std::sync::Arc;
+use std::time::{Duration, Instant};
 
 use a4a_proto::v1 as pb;
 use a4a_proto::v1::policy_service_client::PolicyServiceClient;
@@ -45,10 +59,12 @@ use tonic::transport::{Certificate, Channel, ClientTlsConfig, Endpoint, Identity
 
 mod affordance;
 pub mod blocking;
+pub mod retry;
 pub mod session;
 
 pub use a4a_proto::v1::{ModelInfo, Timing};
 pub use affordance::{Affordance, AffordanceOptions, PointQuery, PointTracks, RigidMotion};
+pub use retry::RetryPolicy;
 pub use session::{Session, SessionOptions};
 
 /// Largest message the client sends or accepts (matches the server default).
@@ -379,6 +395,8 @@ pub struct ConnectOptions {
     identity: Option<(Vec<u8>, Vec<u8>)>,
     domain: Option<String>,
     token: Option<String>,
+    retry: RetryPolicy,
+    ejection: Option<Duration>,
 }
 
 impl std::fmt::Debug for ConnectOptions {
@@ -388,6 +406,8 @@ impl std::fmt::Debug for ConnectOptions {
             .field("client_identity", &self.identity.is_some())
             .field("domain_name", &self.domain)
             .field("bearer_token", &self.token.as_ref().map(|_| "<redacted>"))
+            .field("retry", &self.retry)
+            .field("ejection", &self.ejection)
             .finish()
     }
 }
@@ -421,6 +441,19 @@ impl ConnectOptions {
     /// Sends `authorization: Bearer <token>` with every call.
     pub fn bearer_token(mut self, token: impl Into<String>) -> Self {
         self.token = Some(token.into());
+        self
+    }
+
+    /// Retries idempotent unary calls by `policy` (default: no retries).
+    pub fn retry(mut self, policy: RetryPolicy) -> Self {
+        self.retry = policy;
+        self
+    }
+
+    /// How long an endpoint that answered UNAVAILABLE (or lost its connection) stays out of the
+    /// rotation of a client with several endpoints (default 5 s).
+    pub fn ejection(mut self, cool_down: Duration) -> Self {
+        self.ejection = Some(cool_down);
         self
     }
 
@@ -481,10 +514,42 @@ impl tonic::service::Interceptor for Credentials {
 /// The service under every call: the channel, with [`Credentials`] added to each request.
 pub type Transport = InterceptedService<Channel, Credentials>;
 
-/// A connection to an a4a server. Cheap to clone; clones share the HTTP/2 connection.
+/// A unary call's outcome with what it took: used by load generators and by callers that
+/// want to see the retries.
+#[derive(Debug)]
+pub struct Attempted<T> {
+    /// The answer, or the last attempt's error.
+    pub result: Result<T>,
+    /// Attempts made (1 when the first one answered).
+    pub attempts: u32,
+    /// The codes of the attempts that failed and were retried, in order.
+    pub retried: Vec<tonic::Code>,
+}
+
+/// The endpoints of a client and the picker between them.
+struct Pool {
+    endpoints: Vec<(String, PolicyServiceClient<Transport>)>,
+    picker: retry::Picker,
+}
+
+impl std::fmt::Debug for Pool {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Pool").field("endpoints", &self.endpoints.iter().map(|e| &e.0).collect::<Vec<_>>()).finish()
+    }
+}
+
+fn stub(channel: Channel, credentials: Credentials) -> PolicyServiceClient<Transport> {
+    PolicyServiceClient::with_interceptor(channel, credentials)
+        .max_decoding_message_size(MAX_MESSAGE_BYTES)
+        .max_encoding_message_size(MAX_MESSAGE_BYTES)
+}
+
+/// A connection to one a4a server, or to several replicas (round-robin with ejection; see
+/// [`retry`]). Cheap to clone; clones share the HTTP/2 connections.
 #[derive(Debug, Clone)]
 pub struct Client {
-    inner: PolicyServiceClient<Transport>,
+    pool: Arc<Pool>,
+    retry: RetryPolicy,
 }
 
 impl Client {
@@ -496,12 +561,37 @@ impl Client {
     /// Connects to `endpoint` with TLS and/or a bearer token (`https://host:port` for TLS;
     /// a bare `host:port` means `https://` when `options` has TLS settings).
     pub async fn connect_with(endpoint: impl Into<String>, options: &ConnectOptions) -> Result<Self> {
-        let mut uri = endpoint.into();
+        let (uri, endpoint) = Self::endpoint(endpoint.into(), options)?;
+        let channel = endpoint.connect().await?;
+        Self::from_channels(vec![(uri, channel)], options)
+    }
+
+    /// A client over several replicas of one deployment, each `http(s)://host:port`: calls go
+    /// round-robin, an endpoint that answers UNAVAILABLE sits out its cool-down
+    /// ([`ConnectOptions::ejection`]), and with [`ConnectOptions::retry`] a failed idempotent
+    /// call is retried on the next endpoint. Connections are made on first use, so a replica
+    /// that is down now does not fail this call.
+    pub fn connect_many<I, S>(endpoints: I, options: &ConnectOptions) -> Result<Self>
+    where
+        I: IntoIterator<Item = S>,
+        S: Into<String>,
+    {
+        let mut channels = Vec::new();
+        for e in endpoints {
+            let (uri, endpoint) = Self::endpoint(e.into(), options)?;
+            channels.push((uri, endpoint.connect_lazy()));
+        }
+        if channels.is_empty() {
+            return Err(ClientError::InvalidEndpoint("no endpoint given".into()));
+        }
+        Self::from_channels(channels, options)
+    }
+
+    fn endpoint(mut uri: String, options: &ConnectOptions) -> Result<(String, Endpoint)> {
         if !uri.contains("://") {
             let scheme = if options.uses_tls() { "https" } else { "http" };
             uri = format!("{scheme}://{uri}");
         }
-        let credentials = options.token.as_deref().map(Credentials::bearer).transpose()?.unwrap_or_default();
         let mut endpoint = Endpoint::from_shared(uri.clone()).map_err(|_| ClientError::InvalidEndpoint(uri.clone()))?;
         match endpoint.uri().scheme_str() {
             Some("https") => endpoint = endpoint.tls_config(options.tls_config()?)?,
@@ -510,7 +600,14 @@ impl Client {
             }
             _ => {}
         }
-        Ok(Self::with_credentials(endpoint.tcp_nodelay(true).connect().await?, credentials))
+        Ok((uri, endpoint.tcp_nodelay(true)))
+    }
+
+    fn from_channels(channels: Vec<(String, Channel)>, options: &ConnectOptions) -> Result<Self> {
+        let credentials = options.token.as_deref().map(Credentials::bearer).transpose()?.unwrap_or_default();
+        let picker = retry::Picker::new(channels.len(), options.ejection.unwrap_or(retry::DEFAULT_EJECTION));
+        let endpoints = channels.into_iter().map(|(uri, c)| (uri, stub(c, credentials.clone()))).collect();
+        Ok(Client { pool: Arc::new(Pool { endpoints, picker }), retry: options.retry.clone() })
     }
 
     /// A client over an existing channel (custom TLS, load balancing), without a token.
@@ -520,25 +617,93 @@ impl Client {
 
     /// A client over an existing channel that sends `credentials` with every call.
     pub fn with_credentials(channel: Channel, credentials: Credentials) -> Self {
-        let inner = PolicyServiceClient::with_interceptor(channel, credentials)
-            .max_decoding_message_size(MAX_MESSAGE_BYTES)
-            .max_encoding_message_size(MAX_MESSAGE_BYTES);
-        Client { inner }
+        let pool = Pool {
+            endpoints: vec![(String::new(), stub(channel, credentials))],
+            picker: retry::Picker::new(1, retry::DEFAULT_EJECTION),
+        };
+        Client { pool: Arc::new(pool), retry: RetryPolicy::default() }
     }
 
-    /// The generated stub, for calls this wrapper does not cover.
+    /// The same client with another retry policy.
+    pub fn with_retry(mut self, policy: RetryPolicy) -> Self {
+        self.retry = policy;
+        self
+    }
+
+    /// The retry policy.
+    pub fn retry_policy(&self) -> &RetryPolicy {
+        &self.retry
+    }
+
+    /// The endpoints, in order (empty strings for clients made from a channel).
+    pub fn endpoints(&self) -> Vec<String> {
+        self.pool.endpoints.iter().map(|e| e.0.clone()).collect()
+    }
+
+    /// The generated stub of the next endpoint, for calls this wrapper does not cover (these
+    /// are not retried).
     pub fn raw(&self) -> PolicyServiceClient<Transport> {
-        self.inner.clone()
+        let i = self.pool.picker.pick(Instant::now());
+        self.pool.endpoints[i].1.clone()
+    }
+
+    /// Runs an idempotent unary call by the retry policy; `timeout` is each attempt's
+    /// `grpc-timeout`, capped by what is left of the policy's deadline.
+    pub async fn call_idempotent<M, R, F, Fut>(&self, message: M, timeout: Option<Duration>, call: F) -> Attempted<R>
+    where
+        M: Clone,
+        F: Fn(PolicyServiceClient<Transport>, tonic::Request<M>) -> Fut,
+        Fut: Future<Output = Result<tonic::Response<R>, tonic::Status>>,
+    {
+        let policy = &self.retry;
+        let started = Instant::now();
+        let deadline = policy.deadline.and_then(|d| started.checked_add(d));
+        let mut retried = Vec::new();
+        let mut attempt = 1;
+        loop {
+            let now = Instant::now();
+            let i = self.pool.picker.pick(now);
+            let mut request = tonic::Request::new(message.clone());
+            let left = deadline.map(|d| d.saturating_duration_since(now));
+            if let Some(t) = [timeout, left].into_iter().flatten().min() {
+                request.set_timeout(t);
+            }
+            let status = match call(self.pool.endpoints[i].1.clone(), request).await {
+                Ok(response) => {
+                    self.pool.picker.restore(i);
+                    return Attempted { result: Ok(response.into_inner()), attempts: attempt, retried };
+                }
+                Err(status) => status,
+            };
+            let failure = policy.classify(&status);
+            if failure.ejects() && self.pool.endpoints.len() > 1 {
+                self.pool.picker.eject(i, Instant::now());
+            }
+            let pause = policy.backoff(attempt, retry::unit_sample());
+            let out_of_time = deadline.is_some_and(|d| Instant::now() + pause >= d);
+            if !failure.retryable() || attempt >= policy.max_attempts || out_of_time {
+                return Attempted { result: Err(status.into()), attempts: attempt, retried };
+            }
+            retried.push(status.code());
+            tokio::time::sleep(pause).await;
+            attempt += 1;
+        }
     }
 
     /// The served models.
     pub async fn list_models(&self) -> Result<Vec<ModelInfo>> {
-        Ok(self.inner.clone().list_models(pb::ListModelsRequest {}).await?.into_inner().models)
+        let call = |mut stub: PolicyServiceClient<Transport>, r: tonic::Request<pb::ListModelsRequest>| async move {
+            stub.list_models(r).await
+        };
+        Ok(self.call_idempotent(pb::ListModelsRequest {}, None, call).await.result?.models)
     }
 
     /// One model's description.
     pub async fn model_info(&self, name: &str) -> Result<ModelInfo> {
-        Ok(self.inner.clone().get_model(pb::GetModelRequest { name: name.to_string() }).await?.into_inner())
+        let call = |mut stub: PolicyServiceClient<Transport>, r: tonic::Request<pb::GetModelRequest>| async move {
+            stub.get_model(r).await
+        };
+        self.call_idempotent(pb::GetModelRequest { name: name.to_string() }, None, call).await.result
     }
 
     /// One action chunk for `observation`.
@@ -553,14 +718,26 @@ impl Client {
         observation: Observation,
         options: &PredictOptions,
     ) -> Result<Prediction> {
-        let request = options.wrap(options.request(model, observation));
-        let response = self.inner.clone().predict(request).await?.into_inner();
+        let response = self.predict_request(options.request(model, observation), options.timeout).await.result?;
         let chunk = response.chunk.ok_or_else(|| ClientError::InvalidResponse("no chunk".into()))?;
         let timing = response.timing.ok_or_else(|| ClientError::InvalidResponse("no timing".into()))?;
         Ok(Prediction { chunk: ActionChunk::from_proto(chunk)?, timing })
     }
 
-    /// The chunk step by step, as the server produces it.
+    /// `Predict` with a hand-built wire request, retried by the policy, with its attempts.
+    pub async fn predict_request(
+        &self,
+        request: pb::PredictRequest,
+        timeout: Option<Duration>,
+    ) -> Attempted<pb::PredictResponse> {
+        let call = |mut stub: PolicyServiceClient<Transport>, r: tonic::Request<pb::PredictRequest>| async move {
+            stub.predict(r).await
+        };
+        self.call_idempotent(request, timeout, call).await
+    }
+
+    /// The chunk step by step, as the server produces it. Never retried: the caller may act
+    /// on a step before the stream fails.
     pub async fn predict_stream(
         &self,
         model: &str,
@@ -568,14 +745,17 @@ impl Client {
         options: &PredictOptions,
     ) -> Result<PredictStream> {
         let request = options.wrap(options.request(model, observation));
-        let inner = self.inner.clone().predict_stream(request).await?.into_inner();
+        let inner = self.raw().predict_stream(request).await?.into_inner();
         Ok(PredictStream { inner, done: None, finished: false })
     }
 
     /// `PredictAffordance` with a hand-built wire request (see
-    /// [`Client::predict_affordance`] for the typed call).
+    /// [`Client::predict_affordance`] for the typed call), retried by the policy.
     pub async fn predict_affordance_raw(&self, request: pb::AffordanceRequest) -> Result<pb::AffordanceResponse> {
-        Ok(self.inner.clone().predict_affordance(request).await?.into_inner())
+        let call = |mut stub: PolicyServiceClient<Transport>, r: tonic::Request<pb::AffordanceRequest>| async move {
+            stub.predict_affordance(r).await
+        };
+        self.call_idempotent(request, None, call).await.result
     }
 }
 
