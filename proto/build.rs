@@ -6,7 +6,7 @@ use std::{env, path::PathBuf};
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
     println!("cargo:rerun-if-changed=a4a");
-    let fds = protox::compile(["a4a/v1/policy.proto"], ["."])?;
+    let fds = protox::compile(["a4a/v1/policy.proto", "a4a/v1/admin.proto"], ["."])?;
     let out = PathBuf::from(env::var("OUT_DIR")?);
     std::fs::write(out.join("a4a_descriptor.bin"), fds.encode_to_vec())?;
     tonic_prost_build::configure()

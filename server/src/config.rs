@@ -516,51 +516,66 @@ fn validate_plan(plan: &[PlannedModel]) -> Result<(), ConfigError> {
 /// Loads the planned models. Embedded checkpoints are written to `embedded_dir`'s directory,
 /// which must outlive the server.
 pub fn load(plan: &[PlannedModel], embedded: Option<&embedded::Materialized>) -> Result<Vec<ModelSpec>, ConfigError> {
-    let mut specs = Vec::with_capacity(plan.len());
-    for m in plan {
-        let (dir, source) = match &m.source {
-            ModelSource::Dir(dir) => (dir.clone(), dir.display().to_string()),
-            ModelSource::Embedded(name) => {
-                let dir = embedded
-                    .and_then(|e| e.models.iter().find(|(n, _)| n == name))
-                    .map(|(_, d)| d.clone())
-                    .ok_or_else(|| ConfigError::Invalid(format!("no embedded model {name:?} in this build")))?;
-                (dir, format!("embedded:{name}"))
-            }
-        };
-        let load_err =
-            |error| ConfigError::Load { name: m.name.clone(), source_path: source.clone(), error: Box::new(error) };
-        let device = parse_device(&m.device)?;
-        let opts = LoadOptions {
-            device: device.clone(),
-            tokenizer: m.tokenizer.clone(),
-            unnorm_key: m.unnorm_key.clone(),
-            dtype: parse_dtype(&m.dtype)?,
-        };
-        let t0 = std::time::Instant::now();
-        let policy = a4a_models::load(&dir, &opts).map_err(load_err)?;
-        let version = checkpoint_version(&dir).map_err(load_err)?;
-        tracing::info!(
-            model = %m.name,
-            source = %source,
-            family = %policy.spec().family,
-            stage = %policy.spec().stage,
-            version = %version,
-            dtype = %policy.spec().dtype,
-            secs = t0.elapsed().as_secs_f64(),
-            peak_rss_bytes = a4a_models::peak_rss_bytes().unwrap_or(0),
-            "loaded"
-        );
-        specs.push(ModelSpec {
-            name: m.name.clone(),
-            policy: Arc::from(policy),
-            source,
-            version,
-            device,
-            batching: m.batching,
-        });
-    }
-    Ok(specs)
+    plan.iter().map(|m| load_from(m, &resolve(m, embedded)?)).collect()
+}
+
+/// Where a planned model's checkpoint is: its directory and the `source` that `GetModel` shows.
+#[derive(Debug, Clone)]
+pub struct Resolved {
+    /// The checkpoint directory.
+    pub dir: PathBuf,
+    /// A path, or `embedded:<name>`.
+    pub source: String,
+}
+
+/// Finds a planned model's checkpoint directory.
+pub fn resolve(m: &PlannedModel, embedded: Option<&embedded::Materialized>) -> Result<Resolved, ConfigError> {
+    Ok(match &m.source {
+        ModelSource::Dir(dir) => Resolved { dir: dir.clone(), source: dir.display().to_string() },
+        ModelSource::Embedded(name) => {
+            let dir = embedded
+                .and_then(|e| e.models.iter().find(|(n, _)| n == name))
+                .map(|(_, d)| d.clone())
+                .ok_or_else(|| ConfigError::Invalid(format!("no embedded model {name:?} in this build")))?;
+            Resolved { dir, source: format!("embedded:{name}") }
+        }
+    })
+}
+
+/// Loads one planned model from its resolved checkpoint (at start, and again on a hot reload).
+pub fn load_from(m: &PlannedModel, at: &Resolved) -> Result<ModelSpec, ConfigError> {
+    let Resolved { dir, source } = at;
+    let load_err =
+        |error| ConfigError::Load { name: m.name.clone(), source_path: source.clone(), error: Box::new(error) };
+    let device = parse_device(&m.device)?;
+    let opts = LoadOptions {
+        device: device.clone(),
+        tokenizer: m.tokenizer.clone(),
+        unnorm_key: m.unnorm_key.clone(),
+        dtype: parse_dtype(&m.dtype)?,
+    };
+    let t0 = std::time::Instant::now();
+    let policy = a4a_models::load(dir, &opts).map_err(load_err)?;
+    let version = checkpoint_version(dir).map_err(load_err)?;
+    tracing::info!(
+        model = %m.name,
+        source = %source,
+        family = %policy.spec().family,
+        stage = %policy.spec().stage,
+        version = %version,
+        dtype = %policy.spec().dtype,
+        secs = t0.elapsed().as_secs_f64(),
+        peak_rss_bytes = a4a_models::peak_rss_bytes().unwrap_or(0),
+        "loaded"
+    );
+    Ok(ModelSpec {
+        name: m.name.clone(),
+        policy: Arc::from(policy),
+        source: source.clone(),
+        version,
+        device,
+        batching: m.batching,
+    })
 }
 
 #[cfg(test)]

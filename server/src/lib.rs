@@ -16,6 +16,7 @@ pub mod fit;
 pub mod metrics;
 pub mod openpi;
 pub mod registry;
+pub mod reload;
 pub mod security;
 pub mod server;
 pub mod service;

@@ -1,6 +1,9 @@
 //! `a4a-server`: serves robot policies over gRPC (`serve`) and runs them offline (`predict`).
 
+use std::sync::Arc;
+
 use a4a_server::config::{FileConfig, ServeArgs};
+use a4a_server::reload::{PlanLoader, Reloader};
 use anyhow::Context;
 use clap::{Parser, Subcommand};
 
@@ -79,9 +82,11 @@ fn serve(args: ServeArgs) -> anyhow::Result<()> {
         None
     };
     let models = a4a_server::config::load(&plan, embedded.as_ref())?;
+    let loader = Arc::new(PlanLoader::new(&plan, embedded.as_ref())?);
     let runtime = tokio::runtime::Builder::new_multi_thread().enable_all().build().context("starting tokio")?;
     let served = runtime.block_on(async {
         let signal = shutdown_signal();
+        let hangups = hangup_signal();
         let _metrics = if args.no_metrics {
             None
         } else {
@@ -92,7 +97,10 @@ fn serve(args: ServeArgs) -> anyhow::Result<()> {
             Some(listener)
         };
         let server = a4a_server::start(models, options).await?;
+        server.reloader().set_loader(loader);
+        let reloads = tokio::spawn(reload_on_hangup(hangups, Arc::clone(server.reloader())));
         server.run_until(signal).await?;
+        reloads.abort();
         anyhow::Ok(())
     });
     // Dropping the runtime would wait for every blocking task (a preprocessing job, the join
@@ -105,6 +113,45 @@ fn serve(args: ServeArgs) -> anyhow::Result<()> {
 /// How long the runtime gets to stop its tasks after the drain (see `server.rs` for the rest of
 /// the one-second budget after the drain deadline).
 const RUNTIME_SHUTDOWN: std::time::Duration = std::time::Duration::from_millis(100);
+
+/// SIGHUP's stream, if there is one.
+#[cfg(unix)]
+type Hangups = Option<tokio::signal::unix::Signal>;
+/// No SIGHUP here: hot reload only through the admin RPC.
+#[cfg(not(unix))]
+type Hangups = Option<std::convert::Infallible>;
+
+/// SIGHUP's stream, registered now so that a SIGHUP during warm-up does not end the process
+/// (its default action).
+fn hangup_signal() -> Hangups {
+    #[cfg(unix)]
+    match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::hangup()) {
+        Ok(s) => Some(s),
+        Err(e) => {
+            tracing::error!(error = %e, "cannot listen for SIGHUP; hot reload only through the admin RPC");
+            None
+        }
+    }
+    #[cfg(not(unix))]
+    None
+}
+
+/// Reloads every model on each SIGHUP (docs/operations.md, "Hot reload"); the reloader logs and
+/// counts each outcome.
+async fn reload_on_hangup(hangups: Hangups, reloader: Arc<Reloader>) {
+    #[cfg(unix)]
+    {
+        let Some(mut hangups) = hangups else { return };
+        while hangups.recv().await.is_some() {
+            tracing::info!("SIGHUP: reloading every model");
+            if let Err(e) = reloader.reload(&[]).await {
+                tracing::error!(error = %e, "reload refused");
+            }
+        }
+    }
+    #[cfg(not(unix))]
+    let _ = (hangups, reloader);
+}
 
 /// Resolves on SIGINT or SIGTERM. The handlers are registered when this is called (before the
 /// models warm up), not when the future is first polled, so that no early signal kills the

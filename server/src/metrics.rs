@@ -46,6 +46,10 @@ pub const SESSION_SUPERSEDED: &str = "a4a_session_superseded_observations";
 /// Measured session turnaround in control steps (the delay estimate's samples), by `model`.
 pub const SESSION_DELAY_STEPS: &str = "a4a_session_delay_steps";
 
+/// Hot reloads, by `model` and `result` (`reloaded`, `unchanged`, `load_failed`,
+/// `warmup_failed`, `refused`; rendered with `_total`).
+pub const RELOADS: &str = "a4a_reloads";
+
 /// Latency buckets, seconds: 100 µs to 60 s.
 const LATENCY_BUCKETS: &[f64] = &[
     0.0001, 0.00025, 0.0005, 0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0, 30.0, 60.0,
@@ -95,6 +99,7 @@ fn describe() {
     );
     describe_gauge!(SESSIONS_OPEN, Unit::Count, "Open Session streams.");
     describe_counter!(SESSION_SUPERSEDED, "Session observations replaced by a newer one before they ran.");
+    describe_counter!(RELOADS, "Hot reloads, by model and result.");
     describe_histogram!(SESSION_DELAY_STEPS, Unit::Count, "Measured session turnaround in control steps.");
 }
 

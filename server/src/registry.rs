@@ -3,7 +3,7 @@
 use std::collections::HashMap;
 use std::io::Read;
 use std::path::Path;
-use std::sync::Arc;
+use std::sync::{Arc, Mutex, MutexGuard, PoisonError, RwLock};
 use std::thread::JoinHandle;
 
 use a4a_models::{Policy, PolicyError, Stage};
@@ -32,7 +32,9 @@ pub struct ModelSpec {
     pub batching: BatchLimits,
 }
 
-/// One served model.
+/// One served version of a model. Handlers and sessions hold it (`Arc`) for as long as they use
+/// it; once a reload has replaced it in the [`Registry`] and the last holder lets go, dropping it
+/// closes its queue, and its model thread finishes what is queued and exits (the drain).
 pub struct Model {
     /// Name used in requests.
     pub name: String,
@@ -44,6 +46,12 @@ pub struct Model {
     pub queue: Arc<ModelQueue>,
     /// Its state, published by the model thread.
     pub state: watch::Receiver<ModelState>,
+}
+
+impl Drop for Model {
+    fn drop(&mut self) {
+        self.queue.close();
+    }
 }
 
 impl Model {
@@ -71,68 +79,159 @@ impl Model {
             ModelState::Stopped => Err(ServeError::Unavailable(format!("model {:?} has stopped", self.name))),
         }
     }
+
+    /// The served version (the checkpoint's content hash).
+    pub fn version(&self) -> &str {
+        &self.info.version
+    }
 }
 
-/// All served models, in configuration order.
+/// Starts the model thread of `spec` (it warms the model up first).
+fn launch(spec: ModelSpec) -> Result<(Arc<Model>, JoinHandle<()>), ServeError> {
+    let queue = ModelQueue::new(&spec.name, spec.batching);
+    let (state_tx, state_rx) = watch::channel(ModelState::WarmingUp);
+    let info = api::model_info(
+        spec.policy.spec(),
+        ModelDescription {
+            name: &spec.name,
+            version: &spec.version,
+            source: &spec.source,
+            device: &device_name(&spec.device),
+            batching: pb::BatchingInfo {
+                max_batch: spec.batching.max_batch as u32,
+                max_delay_ms: spec.batching.max_delay.as_millis() as u32,
+                queue_capacity: spec.batching.queue_capacity as u32,
+            },
+        },
+    );
+    let worker = Worker {
+        name: spec.name.clone(),
+        policy: Arc::clone(&spec.policy),
+        device: spec.device.clone(),
+        queue: Arc::clone(&queue),
+        state: state_tx,
+    };
+    let thread = worker
+        .spawn()
+        .map_err(|e| ServeError::Internal(format!("cannot start the thread of model {:?}: {e}", spec.name)))?;
+    Ok((Arc::new(Model { name: spec.name, policy: spec.policy, info, queue, state: state_rx }), thread))
+}
+
+/// All served models, in configuration order. Each name has one current version, which a hot
+/// reload ([`crate::reload`]) swaps atomically; requests take the current version once, at
+/// admission, and keep it to the end.
 pub struct Registry {
-    models: Vec<Arc<Model>>,
+    slots: Vec<RwLock<Arc<Model>>>,
     by_name: HashMap<String, usize>,
+    /// Queues of versions that are not current (warming up for a reload, or draining after
+    /// one), so that a shutdown reaches them too; pruned once only this list holds them.
+    others: Mutex<Vec<Arc<ModelQueue>>>,
+    /// Model threads started by reloads (those of the first versions go to the caller of
+    /// [`Registry::start`]).
+    threads: Mutex<Vec<JoinHandle<()>>>,
+    /// Counts switches, so that watchers (health) can follow the current versions.
+    switches: watch::Sender<u64>,
 }
 
 impl Registry {
     /// Starts one model thread per model. Names must be unique.
     pub fn start(specs: Vec<ModelSpec>) -> Result<(Registry, Vec<JoinHandle<()>>), ServeError> {
-        let mut models = Vec::with_capacity(specs.len());
+        let mut slots = Vec::with_capacity(specs.len());
         let mut by_name = HashMap::new();
         let mut threads = Vec::with_capacity(specs.len());
         for spec in specs {
-            if by_name.insert(spec.name.clone(), models.len()).is_some() {
+            if by_name.insert(spec.name.clone(), slots.len()).is_some() {
                 return Err(ServeError::Internal(format!("model name {:?} is used twice", spec.name)));
             }
-            let queue = ModelQueue::new(&spec.name, spec.batching);
-            let (state_tx, state_rx) = watch::channel(ModelState::WarmingUp);
-            let info = api::model_info(
-                spec.policy.spec(),
-                ModelDescription {
-                    name: &spec.name,
-                    version: &spec.version,
-                    source: &spec.source,
-                    device: &device_name(&spec.device),
-                    batching: pb::BatchingInfo {
-                        max_batch: spec.batching.max_batch as u32,
-                        max_delay_ms: spec.batching.max_delay.as_millis() as u32,
-                        queue_capacity: spec.batching.queue_capacity as u32,
-                    },
-                },
-            );
-            let worker = Worker {
-                name: spec.name.clone(),
-                policy: Arc::clone(&spec.policy),
-                device: spec.device.clone(),
-                queue: Arc::clone(&queue),
-                state: state_tx,
-            };
-            let thread = worker
-                .spawn()
-                .map_err(|e| ServeError::Internal(format!("cannot start the thread of model {:?}: {e}", spec.name)))?;
+            let (model, thread) = launch(spec)?;
             threads.push(thread);
-            models.push(Arc::new(Model { name: spec.name, policy: spec.policy, info, queue, state: state_rx }));
+            slots.push(RwLock::new(model));
         }
-        Ok((Registry { models, by_name }, threads))
+        let registry = Registry {
+            slots,
+            by_name,
+            others: Mutex::new(Vec::new()),
+            threads: Mutex::new(Vec::new()),
+            switches: watch::Sender::new(0),
+        };
+        Ok((registry, threads))
     }
 
-    /// The model called `name`, or NOT_FOUND.
-    pub fn get(&self, name: &str) -> Result<&Arc<Model>, ServeError> {
-        self.by_name.get(name).map(|&i| &self.models[i]).ok_or_else(|| ServeError::UnknownModel {
-            name: name.to_string(),
-            known: self.models.iter().map(|m| m.name.clone()).collect(),
-        })
+    fn slot(&self, name: &str) -> Result<&RwLock<Arc<Model>>, ServeError> {
+        self.by_name
+            .get(name)
+            .map(|&i| &self.slots[i])
+            .ok_or_else(|| ServeError::UnknownModel { name: name.to_string(), known: self.names() })
     }
 
-    /// Every model, in configuration order.
-    pub fn models(&self) -> &[Arc<Model>] {
-        &self.models
+    /// The current version of the model called `name`, or NOT_FOUND.
+    pub fn get(&self, name: &str) -> Result<Arc<Model>, ServeError> {
+        self.slot(name).map(|s| Arc::clone(&read(s)))
     }
+
+    /// The current version of every model, in configuration order.
+    pub fn models(&self) -> Vec<Arc<Model>> {
+        self.slots.iter().map(|s| Arc::clone(&read(s))).collect()
+    }
+
+    /// The model names, in configuration order.
+    pub fn names(&self) -> Vec<String> {
+        self.slots.iter().map(|s| read(s).name.clone()).collect()
+    }
+
+    /// Starts a new version of an existing model beside the current one; it serves only after
+    /// [`Registry::switch`].
+    pub fn launch_version(&self, spec: ModelSpec) -> Result<Arc<Model>, ServeError> {
+        self.slot(&spec.name)?;
+        let (model, thread) = launch(spec)?;
+        lock(&self.threads).push(thread);
+        let mut others = lock(&self.others);
+        others.retain(|q| Arc::strong_count(q) > 1);
+        others.push(Arc::clone(&model.queue));
+        Ok(model)
+    }
+
+    /// Makes `model` the current version of its name and returns the one it replaces, marked
+    /// retired (its thread exits without touching the readiness gauge once it has drained).
+    pub fn switch(&self, model: Arc<Model>) -> Result<Arc<Model>, ServeError> {
+        let slot = self.slot(&model.name)?;
+        let new_queue = Arc::clone(&model.queue);
+        let old = std::mem::replace(&mut *slot.write().unwrap_or_else(PoisonError::into_inner), model);
+        old.queue.retire();
+        {
+            let mut others = lock(&self.others);
+            others.retain(|q| !Arc::ptr_eq(q, &new_queue) && Arc::strong_count(q) > 1);
+            others.push(Arc::clone(&old.queue));
+        }
+        self.switches.send_modify(|n| *n += 1);
+        Ok(old)
+    }
+
+    /// Queues of every version: the current ones, then those warming up or draining.
+    pub fn all_queues(&self) -> Vec<Arc<ModelQueue>> {
+        let mut queues: Vec<_> = self.models().iter().map(|m| Arc::clone(&m.queue)).collect();
+        queues.extend(lock(&self.others).iter().cloned());
+        queues
+    }
+
+    /// Takes the handles of the model threads that reloads started.
+    pub fn take_threads(&self) -> Vec<JoinHandle<()>> {
+        std::mem::take(&mut *lock(&self.threads))
+    }
+
+    /// Changes whenever a model's current version does.
+    pub fn subscribe_switches(&self) -> watch::Receiver<u64> {
+        self.switches.subscribe()
+    }
+}
+
+// A slot or list is replaced whole under its lock, so a poisoned lock still holds a valid value.
+fn read(slot: &RwLock<Arc<Model>>) -> std::sync::RwLockReadGuard<'_, Arc<Model>> {
+    slot.read().unwrap_or_else(PoisonError::into_inner)
+}
+
+fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
+    m.lock().unwrap_or_else(PoisonError::into_inner)
 }
 
 /// `cpu`, `cuda:0`, `metal:0`.

@@ -1,5 +1,5 @@
-//! Assembles the gRPC server (policy service, health, reflection v1 + v1alpha), runs it on a
-//! bound listener and shuts it down gracefully.
+//! Assembles the gRPC server (policy service, admin service, health, reflection v1 + v1alpha),
+//! runs it on a bound listener and shuts it down gracefully.
 //!
 //! Shutdown: stop admitting at once (new calls get UNAVAILABLE, health turns NOT_SERVING,
 //! warm-ups stop), tell tonic to stop accepting and let in-flight calls finish until the drain
@@ -13,6 +13,7 @@ use std::sync::Arc;
 use std::thread::JoinHandle;
 use std::time::Duration;
 
+use a4a_proto::v1::admin_service_server::AdminServiceServer;
 use a4a_proto::v1::policy_service_server::PolicyServiceServer;
 use tokio::sync::oneshot;
 use tokio_stream::StreamExt;
@@ -25,6 +26,7 @@ use tonic_health::server::HealthReporter;
 
 use crate::api::RequestLimits;
 use crate::registry::{ModelSpec, Registry};
+use crate::reload::{AdminApi, Reloader};
 use crate::security::{self, AuthLayer, SecurityOptions};
 use crate::service::PolicyApi;
 use crate::session::SessionLimits;
@@ -108,6 +110,7 @@ pub struct RunningServer {
     local_addr: SocketAddr,
     openpi_addr: Option<SocketAddr>,
     registry: Arc<Registry>,
+    reloader: Arc<Reloader>,
     draining: CancellationToken,
     cancel_streams: CancellationToken,
     stop_accepting: Option<oneshot::Sender<()>>,
@@ -134,6 +137,7 @@ pub async fn start(models: Vec<ModelSpec>, options: ServerOptions) -> Result<Run
     let registry = Arc::new(registry);
     let draining = CancellationToken::new();
     let cancel_streams = CancellationToken::new();
+    let reloader = Arc::new(Reloader::new(Arc::clone(&registry), draining.clone()));
 
     let (health, health_service) = tonic_health::server::health_reporter();
     set_all(&health, &registry, ServingStatus::NotServing).await;
@@ -175,15 +179,17 @@ pub async fn start(models: Vec<ModelSpec>, options: ServerOptions) -> Result<Run
         .add_service(health_service)
         .add_service(reflection_v1)
         .add_service(reflection_v1alpha)
-        .add_service(policy_service);
+        .add_service(policy_service)
+        .add_service(AdminServiceServer::new(AdminApi::new(Arc::clone(&reloader))));
     let serve = tokio::spawn(router.serve_with_incoming_shutdown(incoming, async {
         let _ = stop_rx.await;
     }));
-    tracing::info!(addr = %local_addr, tls = security.tls.is_some(), tokens = security.auth.is_some(), models = ?registry.models().iter().map(|m| &m.name).collect::<Vec<_>>(), "listening");
+    tracing::info!(addr = %local_addr, tls = security.tls.is_some(), tokens = security.auth.is_some(), models = ?registry.names(), "listening");
     Ok(RunningServer {
         local_addr,
         openpi_addr,
         registry,
+        reloader,
         draining,
         cancel_streams,
         stop_accepting: Some(stop_tx),
@@ -202,34 +208,48 @@ async fn set_all(health: &HealthReporter, registry: &Registry, status: ServingSt
     }
 }
 
-/// Keeps `grpc.health.v1` in step with the models: each model's name is SERVING once it has
-/// warmed up; `""` and the policy service are SERVING when every model is; all turn
-/// NOT_SERVING when the drain begins.
+/// Keeps `grpc.health.v1` in step with the models: each model's name is SERVING once its
+/// current version has warmed up; `""` and the policy service are SERVING when every model is;
+/// all turn NOT_SERVING when the drain begins. A hot reload switches only to a warmed-up version,
+/// so a reload does not flap health.
 async fn track_health(health: HealthReporter, registry: Arc<Registry>, draining: CancellationToken) {
-    let mut changes = tokio_stream::StreamMap::new();
-    for (i, m) in registry.models().iter().enumerate() {
-        changes.insert(i, WatchStream::new(m.state.clone()));
-    }
+    let mut switches = registry.subscribe_switches();
     loop {
-        tokio::select! {
-            _ = draining.cancelled() => {
-                set_all(&health, &registry, ServingStatus::NotServing).await;
-                return;
-            }
-            change = changes.next() => {
-                if change.is_none() {
+        // The current versions' states; rebuilt after every switch (the first value of each
+        // stream is the state now).
+        switches.mark_unchanged();
+        let mut changes = tokio_stream::StreamMap::new();
+        for (i, m) in registry.models().iter().enumerate() {
+            changes.insert(i, WatchStream::new(m.state.clone()));
+        }
+        loop {
+            tokio::select! {
+                _ = draining.cancelled() => {
+                    set_all(&health, &registry, ServingStatus::NotServing).await;
                     return;
                 }
-                let mut all_ready = !registry.models().is_empty();
-                for m in registry.models() {
-                    let ready = *m.state.borrow() == ModelState::Ready;
-                    all_ready &= ready;
-                    let status = if ready { ServingStatus::Serving } else { ServingStatus::NotServing };
-                    health.set_service_status(&m.name, status).await;
+                switched = switches.changed() => {
+                    if switched.is_err() {
+                        return;
+                    }
+                    break;
                 }
-                let overall = if all_ready { ServingStatus::Serving } else { ServingStatus::NotServing };
-                health.set_service_status("", overall).await;
-                health.set_service_status(POLICY_SERVICE_NAME, overall).await;
+                change = changes.next() => {
+                    if change.is_none() {
+                        return;
+                    }
+                    let models = registry.models();
+                    let mut all_ready = !models.is_empty();
+                    for m in &models {
+                        let ready = *m.state.borrow() == ModelState::Ready;
+                        all_ready &= ready;
+                        let status = if ready { ServingStatus::Serving } else { ServingStatus::NotServing };
+                        health.set_service_status(&m.name, status).await;
+                    }
+                    let overall = if all_ready { ServingStatus::Serving } else { ServingStatus::NotServing };
+                    health.set_service_status("", overall).await;
+                    health.set_service_status(POLICY_SERVICE_NAME, overall).await;
+                }
             }
         }
     }
@@ -249,6 +269,12 @@ impl RunningServer {
     /// The model registry.
     pub fn registry(&self) -> &Arc<Registry> {
         &self.registry
+    }
+
+    /// Hot reloads of this server's models; it reloads from checkpoint directories once given a
+    /// loader ([`Reloader::set_loader`]).
+    pub fn reloader(&self) -> &Arc<Reloader> {
+        &self.reloader
     }
 
     /// Serves until `signal` resolves or the transport fails, then shuts down.
@@ -271,8 +297,8 @@ impl RunningServer {
     pub async fn shutdown(mut self) -> Result<(), ServerError> {
         tracing::info!(drain_timeout_s = self.drain_timeout.as_secs_f64(), "draining");
         self.draining.cancel();
-        for m in self.registry.models() {
-            m.queue.close();
+        for queue in self.registry.all_queues() {
+            queue.close();
         }
         if let Some(stop) = self.stop_accepting.take() {
             let _ = stop.send(());
@@ -283,8 +309,8 @@ impl RunningServer {
             Ok(Err(e)) => tracing::error!(error = %e, "the transport task failed"),
             Err(_) => {
                 tracing::warn!("drain deadline passed; stopping running forwards and cancelling open streams");
-                for m in self.registry.models() {
-                    m.queue.abort();
+                for queue in self.registry.all_queues() {
+                    queue.abort();
                 }
                 self.cancel_streams.cancel();
                 if tokio::time::timeout(CANCEL_GRACE, &mut self.serve).await.is_err() {
@@ -302,10 +328,11 @@ impl RunningServer {
     /// Aborts every model (no caller is left once the transport has stopped) and waits briefly
     /// for their threads.
     async fn stop_models(&mut self) {
-        for m in self.registry.models() {
-            m.queue.abort();
+        for queue in self.registry.all_queues() {
+            queue.abort();
         }
-        let workers = std::mem::take(&mut self.workers);
+        let mut workers = std::mem::take(&mut self.workers);
+        workers.extend(self.registry.take_threads());
         let join = tokio::task::spawn_blocking(move || {
             for w in workers {
                 let _ = w.join();

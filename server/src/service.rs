@@ -168,7 +168,7 @@ impl Inner {
         if self.draining.is_cancelled() {
             return Err(ServeError::Unavailable("the server is shutting down".into()));
         }
-        let model = Arc::clone(self.registry.get(name)?);
+        let model = self.registry.get(name)?;
         call.model = Some(model.name.clone());
         Ok(model)
     }
@@ -266,7 +266,7 @@ impl PolicyService for PolicyApi {
         let mut call = Call::new("GetModel", &request);
         let result = self.inner.registry.get(&request.get_ref().name).map(|m| {
             call.model = Some(m.name.clone());
-            tonic::Response::new(self.inner.info(m))
+            tonic::Response::new(self.inner.info(&m))
         });
         call.finish(result)
     }

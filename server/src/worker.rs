@@ -160,6 +160,9 @@ pub struct ModelQueue {
     changed: Condvar,
     /// Set at the drain deadline: running forwards stop, queued jobs are refused.
     aborted: AtomicBool,
+    /// Set when a hot reload replaced this version: its model thread no longer speaks for the
+    /// model's readiness.
+    retired: AtomicBool,
 }
 
 impl ModelQueue {
@@ -170,6 +173,7 @@ impl ModelQueue {
             state: Mutex::new(BatchQueue::new(limits)),
             changed: Condvar::new(),
             aborted: AtomicBool::new(false),
+            retired: AtomicBool::new(false),
         })
     }
 
@@ -234,6 +238,16 @@ impl ModelQueue {
     pub fn abort(&self) {
         self.aborted.store(true, Ordering::SeqCst);
         self.close();
+    }
+
+    /// Marks this version as replaced by a hot reload (it keeps serving its holders).
+    pub fn retire(&self) {
+        self.retired.store(true, Ordering::SeqCst);
+    }
+
+    /// Whether [`ModelQueue::retire`] was called.
+    pub fn is_retired(&self) -> bool {
+        self.retired.load(Ordering::SeqCst)
     }
 
     /// Whether [`ModelQueue::abort`] was called.
@@ -369,7 +383,9 @@ impl Worker {
         while let Some(batch) = self.queue.next_batch() {
             self.run_batch(batch);
         }
-        ::metrics::gauge!(metrics::MODEL_READY, "model" => self.name.clone()).set(0.0);
+        if !self.queue.is_retired() {
+            ::metrics::gauge!(metrics::MODEL_READY, "model" => self.name.clone()).set(0.0);
+        }
         self.state.send_replace(ModelState::Stopped);
         tracing::info!(model = %self.name, "model thread stopped");
     }

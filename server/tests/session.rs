@@ -116,7 +116,7 @@ async fn a_newer_observation_supersedes_one_still_waiting() {
     assert_eq!((n.sequence, n.kind), (2, pb::session_notice::Kind::Superseded as i32));
     // b1 waits in the model's queue behind a1; b2 withdraws it.
     b.observe(1, 0, "b1", None).await;
-    let queue = &server.registry().get("toy").unwrap().queue;
+    let queue = Arc::clone(&server.registry().get("toy").unwrap().queue);
     let deadline = tokio::time::Instant::now() + session_toy::PATIENCE;
     while queue.live() == 0 {
         assert!(tokio::time::Instant::now() < deadline, "b1 never queued");
@@ -156,7 +156,7 @@ async fn sessions_batch_with_predict() {
             client.predict("toy", a4a_client::Observation::new().state(vec![0.0]).instruction("p1")).await
         })
     };
-    let queue = &_server.registry().get("toy").unwrap().queue;
+    let queue = Arc::clone(&_server.registry().get("toy").unwrap().queue);
     let deadline = tokio::time::Instant::now() + session_toy::PATIENCE;
     while queue.live() < 2 {
         assert!(tokio::time::Instant::now() < deadline, "jobs never queued");

@@ -149,7 +149,7 @@ pub async fn bind(
         Some(name) => registry.get(name).map_err(|e| OpenpiError::Config(e.to_string()))?,
         None => registry
             .models()
-            .iter()
+            .into_iter()
             .find(|m| m.policy.spec().stage == Stage::Action)
             .ok_or_else(|| OpenpiError::Config("no action model is loaded".into()))?,
     };

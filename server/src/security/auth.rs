@@ -7,8 +7,8 @@
 //!
 //! Which call needs which scope ([`AuthPolicy::required_scope`]): every `a4a.v1.PolicyService`
 //! RPC needs `predict`; health and reflection need `predict` unless opened by flag; any other
-//! path needs `admin`, which includes `predict`. No admin RPC exists yet: the scope is reserved
-//! so that one added later is closed by default.
+//! path needs `admin`, which includes `predict`: `a4a.v1.AdminService` (hot reload), and any
+//! service added later, is closed to robot tokens by default.
 //!
 //! Tokens are kept only as SHA-256 digests and a presented token is compared with every one of
 //! them in constant time ([`TokenSet::scopes_of`]), so neither the timing nor the error tells

@@ -133,7 +133,7 @@ pub async fn serve(
         Some(pb::session_request::Msg::Open(open)) => open,
         _ => return Err(ServeError::invalid("open", "the first message of a session must open it").into()),
     };
-    let model = Arc::clone(ctx.registry.get(&open.model)?);
+    let model = ctx.registry.get(&open.model)?;
     model.expect_stage(Stage::Action, "Session")?;
     model.expect_serving()?;
     let settings = Settings::from_open(&open, &model, &ModelLimits::new(model.policy.as_ref(), &ctx.limits))?;

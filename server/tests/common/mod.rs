@@ -330,7 +330,7 @@ pub async fn wait_serving(addr: std::net::SocketAddr, service: &str) {
 
 /// Waits until `model`'s queue holds `n` admitted requests.
 pub async fn wait_depth(server: &RunningServer, model: &str, n: usize) {
-    let queue = &server.registry().get(model).unwrap().queue;
+    let queue = Arc::clone(&server.registry().get(model).unwrap().queue);
     let deadline = tokio::time::Instant::now() + PATIENCE;
     while queue.depth() != n {
         assert!(tokio::time::Instant::now() < deadline, "queue depth {} never reached {n}", queue.depth());
@@ -345,7 +345,7 @@ pub async fn channel(addr: std::net::SocketAddr) -> tonic::transport::Channel {
 
 /// Waits until `model`'s queue holds `n` jobs whose caller still waits.
 pub async fn wait_live(server: &RunningServer, model: &str, n: usize) {
-    let queue = &server.registry().get(model).unwrap().queue;
+    let queue = Arc::clone(&server.registry().get(model).unwrap().queue);
     let deadline = tokio::time::Instant::now() + PATIENCE;
     while queue.live() != n {
         assert!(tokio::time::Instant::now() < deadline, "live jobs {} never reached {n}", queue.live());
