@@ -10,6 +10,12 @@
 //! Soak runs: `--bad-fraction` mixes in malformed, over-limit and unknown-model requests whose
 //! status codes are checked, and `--window-secs` adds a time series (latency, OK and error
 //! counts, and with `--server-pid` the server's resident memory) to the report.
+//!
+//! Scale-out runs: `--endpoints a,b,c` spreads the requests round-robin over several replicas
+//! (an endpoint that answers UNAVAILABLE sits out a cool-down) and `--retries N` retries a
+//! failed unary call up to N times by the client crate's retry policy; the report then counts
+//! requests accepted (issued), succeeded, failed after their retries, and retried, and the time
+//! series shows the retried attempts per window, so a replica's death shows as a blip.
 
 use std::collections::BTreeMap;
 use std::sync::Arc;
@@ -42,6 +48,22 @@ struct Args {
     /// Server endpoint.
     #[arg(long, default_value = "http://127.0.0.1:50051")]
     endpoint: String,
+    /// Several replicas, comma-separated, used round-robin instead of `--endpoint`.
+    #[arg(long, value_delimiter = ',')]
+    endpoints: Vec<String>,
+    /// Retries of a failed Predict (UNAVAILABLE, a broken connection; see the client crate's
+    /// retry policy); 0 retries nothing. Streams are never retried.
+    #[arg(long, default_value_t = 0)]
+    retries: u32,
+    /// Also retry RESOURCE_EXHAUSTED.
+    #[arg(long)]
+    retry_resource_exhausted: bool,
+    /// Bound on one request's attempts and backoff sleeps together, milliseconds.
+    #[arg(long, default_value_t = 10_000)]
+    retry_deadline_ms: u64,
+    /// Seconds an endpoint that answered UNAVAILABLE is left out of the rotation.
+    #[arg(long, default_value_t = 5.0)]
+    eject_secs: f64,
     /// Model to load (default: the first one the server lists).
     #[arg(long)]
     model: Option<String>,
@@ -192,6 +214,8 @@ struct Sample {
     late: bool,
     kind: Kind,
     result: Result<pb::Timing, tonic::Code>,
+    /// Codes of the attempts that failed and were retried.
+    retried: Vec<tonic::Code>,
 }
 
 #[derive(Serialize)]
@@ -250,6 +274,19 @@ struct Report {
     /// Bad requests sent, and those answered with another code than expected (by kind, code).
     bad: usize,
     bad_unexpected: BTreeMap<String, usize>,
+    /// Retries allowed per request.
+    retries: u32,
+    /// Good requests issued, warm-up included: each one either succeeds or fails after its
+    /// retries.
+    accepted: usize,
+    /// Good requests that ended OK (after retries or not).
+    succeeded: usize,
+    /// Good requests that failed after their last attempt.
+    failed_after_retries: usize,
+    /// Good requests that needed at least one retry.
+    retried_requests: usize,
+    /// Retried attempts, by the code they failed with.
+    retried_attempts: BTreeMap<String, usize>,
     /// The time series, when `--window-secs` is set.
     windows: Vec<Window>,
 }
@@ -266,6 +303,8 @@ struct Window {
     bad_expected: usize,
     /// Bad requests answered otherwise.
     bad_unexpected: usize,
+    /// Attempts of good requests that failed and were retried.
+    retried: usize,
     /// Latency of the good requests from their intended send time.
     p50_ms: f64,
     p99_ms: f64,
@@ -332,20 +371,31 @@ fn build_request(args: &Args, info: &pb::ModelInfo) -> anyhow::Result<(pb::Predi
     Ok((request, format!("{mode} {}", described.join(" "))))
 }
 
+/// One request: its timing or final code, and the codes of its retried attempts.
 async fn call(
     client: &Client,
     request: pb::PredictRequest,
     stream: bool,
+    timeout: Option<Duration>,
+) -> (Result<pb::Timing, tonic::Code>, Vec<tonic::Code>) {
+    if !stream {
+        let out = client.predict_request(request, timeout).await;
+        let code = |e: a4a_client::ClientError| e.code().unwrap_or(tonic::Code::Unknown);
+        let result = out.result.map_err(code).and_then(|r| r.timing.ok_or(tonic::Code::Internal));
+        return (result, out.retried);
+    }
+    (call_stream(client, request, timeout).await, Vec::new())
+}
+
+async fn call_stream(
+    client: &Client,
+    request: pb::PredictRequest,
     timeout: Option<Duration>,
 ) -> Result<pb::Timing, tonic::Code> {
     let mut raw = client.raw();
     let mut req = tonic::Request::new(request);
     if let Some(t) = timeout {
         req.set_timeout(t);
-    }
-    if !stream {
-        let resp = raw.predict(req).await.map_err(|s| s.code())?.into_inner();
-        return resp.timing.ok_or(tonic::Code::Internal);
     }
     let mut messages = raw.predict_stream(req).await.map_err(|s| s.code())?.into_inner();
     loop {
@@ -360,9 +410,6 @@ async fn call(
 #[tokio::main]
 async fn main() -> anyhow::Result<()> {
     let args = Args::parse();
-    if !args.allow_remote && !is_loopback(&args.endpoint) {
-        bail!("{} is not a loopback address; pass --allow-remote to load another host", args.endpoint);
-    }
     if args.concurrency == 0 || args.requests == 0 {
         bail!("--concurrency and --requests must be at least 1");
     }
@@ -374,11 +421,25 @@ async fn main() -> anyhow::Result<()> {
         bail!("--duration-secs must be > 0");
     }
     let connections = args.connections.unwrap_or(args.concurrency.min(64)).max(1);
+    let endpoints = if args.endpoints.is_empty() { vec![args.endpoint.clone()] } else { args.endpoints.clone() };
+    if let Some(remote) = endpoints.iter().find(|e| !args.allow_remote && !is_loopback(e)) {
+        bail!("{remote} is not a loopback address; pass --allow-remote to load another host");
+    }
+    if !(args.eject_secs.is_finite() && args.eject_secs >= 0.0) {
+        bail!("--eject-secs must be >= 0");
+    }
+    let mut policy = a4a_client::RetryPolicy::new(args.retries.saturating_add(1))
+        .with_deadline(Some(Duration::from_millis(args.retry_deadline_ms)));
+    policy.retry_resource_exhausted = args.retry_resource_exhausted;
+    let options = a4a_client::ConnectOptions::new().retry(policy).ejection(Duration::from_secs_f64(args.eject_secs));
     let mut clients = Vec::with_capacity(connections);
     for _ in 0..connections {
-        clients.push(
-            Client::connect(args.endpoint.clone()).await.with_context(|| format!("connecting to {}", args.endpoint))?,
-        );
+        let client = if endpoints.len() == 1 {
+            Client::connect_with(endpoints[0].clone(), &options).await
+        } else {
+            Client::connect_many(endpoints.iter().cloned(), &options)
+        };
+        clients.push(client.with_context(|| format!("connecting to {}", endpoints.join(",")))?);
     }
     let info = match &args.model {
         Some(name) => clients[0].model_info(name).await?,
@@ -473,8 +534,8 @@ async fn open_loop(
         let (request, tx, stream) = (requests.get(kind).clone(), tx.clone(), args.stream);
         tokio::spawn(async move {
             let sent = Instant::now();
-            let result = call(&client, request, stream, timeout).await;
-            let _ = tx.send(Sample { index, intended, sent, done: Instant::now(), late, kind, result });
+            let (result, retried) = call(&client, request, stream, timeout).await;
+            let _ = tx.send(Sample { index, intended, sent, done: Instant::now(), late, kind, result, retried });
             drop(permit);
         });
         sent += 1;
@@ -509,9 +570,9 @@ async fn closed_loop(
                 issued.fetch_add(1, Ordering::Relaxed);
                 let kind = Kind::of(index, fraction);
                 let sent = Instant::now();
-                let result = call(&client, requests.get(kind).clone(), stream, timeout).await;
-                let _ =
-                    tx.send(Sample { index, intended: sent, sent, done: Instant::now(), late: false, kind, result });
+                let (result, retried) = call(&client, requests.get(kind).clone(), stream, timeout).await;
+                let done = Instant::now();
+                let _ = tx.send(Sample { index, intended: sent, sent, done, late: false, kind, result, retried });
             }
         }));
     }
@@ -535,6 +596,12 @@ fn summarize(
     rss: &[Option<f64>],
 ) -> anyhow::Result<Report> {
     samples.sort_by_key(|s| s.index);
+    let good: Vec<&Sample> = samples.iter().filter(|s| s.kind == Kind::Good).collect();
+    let succeeded = good.iter().filter(|s| s.result.is_ok()).count();
+    let mut retried_attempts = BTreeMap::new();
+    for code in good.iter().flat_map(|s| &s.retried) {
+        *retried_attempts.entry(a4a_proto::code_name(*code).to_string()).or_insert(0) += 1;
+    }
     let measured: Vec<&Sample> = samples.iter().filter(|s| s.index >= args.warmup).collect();
     let (mut latency, mut service) = (histogram()?, histogram()?);
     let (mut total, mut inference, mut queue) = (histogram()?, histogram()?, histogram()?);
@@ -577,7 +644,7 @@ fn summarize(
     };
     Ok(Report {
         label: args.label.clone(),
-        endpoint: args.endpoint.clone(),
+        endpoint: if args.endpoints.is_empty() { args.endpoint.clone() } else { args.endpoints.join(",") },
         model: model.to_string(),
         rpc: if args.stream { "PredictStream" } else { "Predict" },
         mode: if args.rate > 0.0 { "open-loop" } else { "closed-loop" },
@@ -603,6 +670,12 @@ fn summarize(
         max_batch_size: max_batch,
         bad,
         bad_unexpected,
+        retries: args.retries,
+        accepted: good.len(),
+        succeeded,
+        failed_after_retries: good.len() - succeeded,
+        retried_requests: good.iter().filter(|s| !s.retried.is_empty()).count(),
+        retried_attempts,
         windows,
     })
 }
@@ -615,7 +688,11 @@ fn time_series(samples: &[&Sample], t0: Instant, width: f64, rss: &[Option<f64>]
     for k in 0..n {
         let mut latency = histogram()?;
         let (mut ok, mut errors, mut bad_expected, mut bad_unexpected) = (0, BTreeMap::new(), 0, 0);
+        let mut retried = 0;
         for s in samples.iter().filter(|s| index(s) == k) {
+            if s.kind == Kind::Good {
+                retried += s.retried.len();
+            }
             let code = s.result.as_ref().map_or_else(|c| *c, |_| tonic::Code::Ok);
             match (s.kind, code) {
                 (Kind::Good, tonic::Code::Ok) => {
@@ -635,6 +712,7 @@ fn time_series(samples: &[&Sample], t0: Instant, width: f64, rss: &[Option<f64>]
             errors,
             bad_expected,
             bad_unexpected,
+            retried,
             p50_ms: ms(0.5),
             p99_ms: ms(0.99),
             server_rss_mib: rss.get(k).copied().flatten(),
@@ -658,6 +736,14 @@ fn print_table(r: &Report) {
         let list: Vec<String> = r.errors.iter().map(|(k, v)| format!("{k} {v}")).collect();
         println!("  errors    {}", list.join(", "));
     }
+    if r.retries > 0 {
+        let codes: Vec<String> = r.retried_attempts.iter().map(|(k, v)| format!("{k} {v}")).collect();
+        let codes = if codes.is_empty() { "none".to_string() } else { codes.join(", ") };
+        println!(
+            "  retries   up to {} per request: accepted {}, succeeded {}, failed after retries {}, retried {} (attempts retried: {codes})",
+            r.retries, r.accepted, r.succeeded, r.failed_after_retries, r.retried_requests
+        );
+    }
     if r.bad > 0 {
         let wrong: Vec<String> = r.bad_unexpected.iter().map(|(k, v)| format!("{k} x{v}")).collect();
         let wrong = if wrong.is_empty() { "none".to_string() } else { wrong.join(", ") };
@@ -680,17 +766,18 @@ fn print_table(r: &Report) {
         return;
     }
     println!(
-        "  {:>11} {:>7} {:>7} {:>8} {:>9} {:>9} {:>9} {:>9}",
-        "window s", "ok", "errors", "bad ok", "bad wrong", "p50 ms", "p99 ms", "RSS MiB"
+        "  {:>11} {:>7} {:>7} {:>8} {:>8} {:>9} {:>9} {:>9} {:>9}",
+        "window s", "ok", "errors", "retried", "bad ok", "bad wrong", "p50 ms", "p99 ms", "RSS MiB"
     );
     for w in &r.windows {
         let errors: usize = w.errors.values().sum();
         let rss = w.server_rss_mib.map_or("-".to_string(), |m| format!("{m:.1}"));
         println!(
-            "  {:>11} {:>7} {:>7} {:>8} {:>9} {:>9.2} {:>9.2} {:>9}",
+            "  {:>11} {:>7} {:>7} {:>8} {:>8} {:>9} {:>9.2} {:>9.2} {:>9}",
             format!("{:.0}-{:.0}", w.start_secs, w.end_secs),
             w.ok,
             errors,
+            w.retried,
             w.bad_expected,
             w.bad_unexpected,
             w.p50_ms,
