@@ -56,12 +56,14 @@ fn main() -> anyhow::Result<()> {
         line += &format!(" f32 {:>7.1} ms {:>5.0} GF/s |", f32_s * 1e3, gflop / f32_s);
         let xv = x.to_vec2::<half::bf16>()?.concat();
         let wv = w.to_vec2::<half::bf16>()?.concat();
-        let packed = PackedBf16::pack(wv.reinterpret_cast(), n, k, None);
         let mut out = vec![0u16; m * n];
         for &path in &paths {
             let s = match path {
                 GemmPath::Portable => best_of(iters, || drop(x.matmul(&w.t().unwrap()).unwrap())),
-                p => best_of(iters, || packed.matmul(p, xv.reinterpret_cast(), m, &mut out, threads)),
+                p => {
+                    let packed = PackedBf16::for_path(p, wv.reinterpret_cast(), n, k, None);
+                    best_of(iters, || packed.matmul(p, xv.reinterpret_cast(), m, &mut out, threads))
+                }
             };
             line += &format!(" bf16 {} {:>7.1} ms {:>5.0} GF/s |", path.name(), s * 1e3, gflop / s);
         }

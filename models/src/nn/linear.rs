@@ -119,7 +119,7 @@ fn pack(weight: &Tensor, bias: Option<&Tensor>) -> Option<Arc<PackedBf16>> {
     let (Storage::Cpu(CpuStorage::BF16(values)), Some((a, b))) = (&*storage, layout.contiguous_offsets()) else {
         return None;
     };
-    Some(PackedBf16::pack(values[a..b].reinterpret_cast(), n, k, bias))
+    Some(PackedBf16::for_path(gemm::path(), values[a..b].reinterpret_cast(), n, k, bias))
 }
 
 /// The product as a candle op, so that it sits in a tensor expression like any other.

@@ -10,6 +10,8 @@
 //! - [`GemmPath::Avx512Bf16`]: BF16 × BF16 products accumulated in F32 (`vdpbf16ps`);
 //! - [`GemmPath::Avx512`]: the weight widened per register tile, the activations once per cache
 //!   block, F32 FMAs (AVX-512F hosts without BF16 arithmetic);
+//! - [`GemmPath::Mkl`]: oneMKL's `cblas_gemm_bf16bf16f32` on the row-major weight, opened at run
+//!   time (`mkl.rs`); chosen on AMX hosts when the library is there (`tests/install_mkl.sh`);
 //! - [`GemmPath::Portable`]: candle's own matmul (any other CPU, and every non-BF16 weight).
 //!
 //! Sums stay F32 through K and are rounded to BF16 once; the bias is then added in BF16 (a second
@@ -20,11 +22,12 @@
 //! in L1; the register tile is [`MR`] rows × [`NR`] columns (16 accumulators). Measured on the
 //! CPUs here in `docs/benchmarks.md` (`cargo run --release -p a4a-models --example gemm_bench`).
 //!
-//! `A4A_GEMM=auto|avx512bf16|avx512|portable` overrides the choice (a path the CPU cannot run is
+//! `A4A_GEMM=auto|mkl|avx512bf16|avx512|portable` overrides the choice (a path the CPU cannot run is
 //! refused with a warning and `auto` is used).
 
 use std::sync::{Arc, OnceLock};
 
+mod mkl;
 #[cfg(target_arch = "x86_64")]
 mod x86;
 
@@ -40,6 +43,8 @@ const KC: usize = 512;
 /// The kernel BF16 linear layers run on.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum GemmPath {
+    /// oneMKL's BF16 GEMM (AMX tiles on Sapphire Rapids and later), loaded at run time.
+    Mkl,
     /// `vdpbf16ps`: AVX-512 with the BF16 extension (Zen 4 and later, Cooper Lake, Sapphire
     /// Rapids and later).
     Avx512Bf16,
@@ -53,6 +58,7 @@ impl GemmPath {
     /// The name `A4A_GEMM` takes and the logs print.
     pub fn name(self) -> &'static str {
         match self {
+            GemmPath::Mkl => "mkl",
             GemmPath::Avx512Bf16 => "avx512bf16",
             GemmPath::Avx512 => "avx512",
             GemmPath::Portable => "portable",
@@ -63,6 +69,7 @@ impl GemmPath {
     pub fn supported(self) -> bool {
         match self {
             GemmPath::Portable => true,
+            GemmPath::Mkl => mkl::get().is_some(),
             #[cfg(target_arch = "x86_64")]
             GemmPath::Avx512Bf16 => {
                 std::is_x86_feature_detected!("avx512f") && std::is_x86_feature_detected!("avx512bf16")
@@ -74,14 +81,21 @@ impl GemmPath {
         }
     }
 
-    /// The fastest path this CPU can run.
+    /// The fastest path this CPU can run: MKL where AMX is there to run it, else the packed
+    /// kernels, else candle's.
     pub fn detect() -> GemmPath {
+        if amx_bf16() && GemmPath::Mkl.supported() {
+            return GemmPath::Mkl;
+        }
         [GemmPath::Avx512Bf16, GemmPath::Avx512].into_iter().find(|p| p.supported()).unwrap_or(GemmPath::Portable)
     }
 
-    /// Every path this CPU can run, fastest first.
+    /// Every path this host can run (MKL where the library opens, whatever the CPU).
     pub fn available() -> Vec<GemmPath> {
-        [GemmPath::Avx512Bf16, GemmPath::Avx512, GemmPath::Portable].into_iter().filter(|p| p.supported()).collect()
+        [GemmPath::Mkl, GemmPath::Avx512Bf16, GemmPath::Avx512, GemmPath::Portable]
+            .into_iter()
+            .filter(|p| p.supported())
+            .collect()
     }
 }
 
@@ -94,11 +108,15 @@ pub fn path() -> GemmPath {
         let Ok(asked) = std::env::var("A4A_GEMM") else { return detected };
         let chosen = match asked.trim().to_ascii_lowercase().as_str() {
             "" | "auto" => return detected,
+            "mkl" => GemmPath::Mkl,
             "avx512bf16" => GemmPath::Avx512Bf16,
             "avx512" => GemmPath::Avx512,
             "portable" => GemmPath::Portable,
             other => {
-                tracing::warn!(A4A_GEMM = other, "unknown GEMM path (auto, avx512bf16, avx512, portable); using auto");
+                tracing::warn!(
+                    A4A_GEMM = other,
+                    "unknown GEMM path (auto, mkl, avx512bf16, avx512, portable); using auto"
+                );
                 return detected;
             }
         };
@@ -114,7 +132,22 @@ pub fn path() -> GemmPath {
 /// The CPU model, the features that decide the path, and the path taken, in one line for the
 /// startup log and every benchmark (hosts of one machine kind differ).
 pub fn describe() -> String {
-    format!("cpu: {}; features: {}; gemm: {}", cpu_model(), cpu_features(), path().name())
+    let lib = match mkl::get() {
+        Some(m) if path() == GemmPath::Mkl => format!(" ({})", m.path),
+        _ => String::new(),
+    };
+    format!("cpu: {}; features: {}; gemm: {}{lib}", cpu_model(), cpu_features(), path().name())
+}
+
+/// Whether the CPU has AMX BF16 tiles, from the kernel's flags (the OS must grant the tile
+/// state, which it only advertises when it does).
+fn amx_bf16() -> bool {
+    static AMX: OnceLock<bool> = OnceLock::new();
+    *AMX.get_or_init(|| {
+        std::fs::read_to_string("/proc/cpuinfo")
+            .map(|s| s.lines().any(|l| l.starts_with("flags") && l.split_whitespace().any(|f| f == "amx_bf16")))
+            .unwrap_or(false)
+    })
 }
 
 /// The CPU's brand string (`cpuid` leaves 0x8000_0002..4), or the architecture's name.
@@ -156,11 +189,8 @@ pub fn cpu_features() -> String {
         feature!("fma");
         feature!("avx512f");
         feature!("avx512bf16");
-        // AMX is read from the kernel's flags: it also needs the OS to grant the tile state.
-        let amx = std::fs::read_to_string("/proc/cpuinfo")
-            .map(|s| s.lines().any(|l| l.starts_with("flags") && l.split_whitespace().any(|f| f == "amx_bf16")))
-            .unwrap_or(false);
-        out.push(if amx { "amx-bf16 (unused: no AMX kernel yet)".into() } else { "no-amx-bf16".into() });
+        out.push(if amx_bf16() { "amx-bf16".into() } else { "no-amx-bf16".into() });
+        out.push(if mkl::get().is_some() { "mkl".into() } else { "no-mkl".into() });
         out.join(" ")
     }
     #[cfg(not(target_arch = "x86_64"))]
@@ -178,6 +208,8 @@ pub struct PackedBf16 {
     kp2: usize,
     data: Vec<u16>,
     bias: Option<Vec<f32>>,
+    /// `data` is the weight as given (`(n, k)` row-major, for MKL), not panels.
+    row_major: bool,
 }
 
 impl std::fmt::Debug for PackedBf16 {
@@ -220,7 +252,20 @@ impl PackedBf16 {
                 }
             });
         }
-        Arc::new(PackedBf16 { n, k, kp2, data, bias })
+        Arc::new(PackedBf16 { n, k, kp2, data, bias, row_major: false })
+    }
+
+    /// The weight as `path` reads it: panels for the packed kernels, the row-major weight itself
+    /// for MKL (which packs for itself).
+    pub fn for_path(path: GemmPath, w: &[u16], n: usize, k: usize, bias: Option<Vec<f32>>) -> Arc<PackedBf16> {
+        if path != GemmPath::Mkl {
+            return PackedBf16::pack(w, n, k, bias);
+        }
+        assert_eq!(w.len(), n * k, "a weight of {n}×{k} needs {} values", n * k);
+        if let Some(b) = &bias {
+            assert_eq!(b.len(), n, "a bias of {n} outputs");
+        }
+        Arc::new(PackedBf16 { n, k, kp2: k, data: w.to_vec(), bias, row_major: true })
     }
 
     /// Output features.
@@ -240,6 +285,9 @@ impl PackedBf16 {
 
     /// The row-major `(n, k)` BF16 bits back.
     pub fn unpack(&self) -> Vec<u16> {
+        if self.row_major {
+            return self.data.clone();
+        }
         let (n, k, kp2) = (self.n, self.k, self.kp2);
         let mut w = vec![0u16; n * k];
         for r in 0..n {
@@ -264,11 +312,15 @@ impl PackedBf16 {
     /// [`GemmPath::supported`]), or on a length mismatch.
     pub fn matmul(&self, path: GemmPath, a: &[u16], m: usize, out: &mut [u16], threads: usize) {
         assert!(path != GemmPath::Portable && path.supported(), "the {} GEMM cannot run here", path.name());
+        assert_eq!(self.row_major, path == GemmPath::Mkl, "a weight packed for another path than {}", path.name());
         let (n, k) = (self.n, self.k);
         assert_eq!(a.len(), m * k, "an input of {m}×{k}");
         assert_eq!(out.len(), m * n, "an output of {m}×{n}");
         if m == 0 || n == 0 {
             return;
+        }
+        if path == GemmPath::Mkl {
+            return self.matmul_mkl(a, m, out, threads);
         }
         // An odd K reads its last value as a pair: give every row a zero after it.
         let padded;
@@ -299,6 +351,40 @@ impl PackedBf16 {
         } else {
             // rayon's pool (the one candle's own kernels use): no thread start per product,
             // which the many small products of a denoising step would feel.
+            rayon::scope(|s| {
+                for t in 1..threads {
+                    let run = &run;
+                    s.spawn(move |_| run(t));
+                }
+                run(0);
+            });
+        }
+    }
+
+    /// The MKL product: column ranges over `threads`, each an F32 GEMM then the rounding.
+    fn matmul_mkl(&self, a: &[u16], m: usize, out: &mut [u16], threads: usize) {
+        let Some(lib) = mkl::get() else { unreachable!("checked by matmul") };
+        let (n, k) = (self.n, self.k);
+        let threads = threads.clamp(1, n.div_ceil(NR));
+        let per = n.div_ceil(threads).next_multiple_of(NR).min(n);
+        let out = OutPtr(out.as_mut_ptr());
+        let run = |t: usize| {
+            let (c0, c1) = (t * per, ((t + 1) * per).min(n));
+            if c0 >= c1 {
+                return;
+            }
+            let width = c1 - c0;
+            let mut sums = vec![0f32; m * width];
+            lib.gemm(a, m, &self.data[c0 * k..c1 * k], width, k, &mut sums);
+            for (r, row) in sums.chunks(width).enumerate() {
+                // SAFETY: row r < m, columns c0..c1 < n are this thread's alone.
+                let dst = unsafe { out.slice(r * n + c0, width) };
+                round_into(dst, row, self.bias.as_ref().map(|b| &b[c0..c1]));
+            }
+        };
+        if threads == 1 {
+            run(0);
+        } else {
             rayon::scope(|s| {
                 for t in 1..threads {
                     let run = &run;
@@ -370,7 +456,7 @@ impl PackedBf16 {
                                     let ap = widened.as_ptr().add(t0 * kc);
                                     x86::widen_tile(tr, ap, kc, panel.as_ptr(), kc / 2, &mut tile)
                                 }
-                                GemmPath::Portable => unreachable!("checked by matmul"),
+                                GemmPath::Portable | GemmPath::Mkl => unreachable!("checked by matmul"),
                             }
                         }
                         #[cfg(not(target_arch = "x86_64"))]
@@ -379,9 +465,7 @@ impl PackedBf16 {
                             for (i, row) in tile.iter().enumerate().take(tr) {
                                 // SAFETY: row r0+t0+i < m, columns p·NR..p·NR+cols < n are this
                                 // thread's.
-                                let dst = unsafe {
-                                    std::slice::from_raw_parts_mut(out.0.add((r0 + t0 + i) * n + p * NR), cols)
-                                };
+                                let dst = unsafe { out.slice((r0 + t0 + i) * n + p * NR, cols) };
                                 let bias = self.bias.as_ref().map(|b| &b[p * NR..p * NR + cols]);
                                 round_into(dst, &row[..cols], bias);
                             }
@@ -417,6 +501,18 @@ fn round_into(dst: &mut [u16], src: &[f32], bias: Option<&[f32]>) {
 
 #[derive(Clone, Copy)]
 struct OutPtr(*mut u16);
+
+impl OutPtr {
+    /// `len` values from `offset`.
+    ///
+    /// # Safety
+    /// They lie inside the output and no other thread touches them meanwhile.
+    #[allow(clippy::mut_from_ref)]
+    unsafe fn slice(&self, offset: usize, len: usize) -> &mut [u16] {
+        // SAFETY: forwarded from the caller.
+        unsafe { std::slice::from_raw_parts_mut(self.0.add(offset), len) }
+    }
+}
 // SAFETY: the threads of one product write disjoint columns (see `PackedBf16::matmul`).
 unsafe impl Send for OutPtr {}
 unsafe impl Sync for OutPtr {}
@@ -447,10 +543,10 @@ mod tests {
         for &(m, n, k) in &[(1, 1, 1), (3, 33, 7), (9, 70, 1030), (17, 64, 2), (130, 40, 600), (2, 5, 1025)] {
             let (a, w) = (bf16_values(m * k, 1), bf16_values(n * k, 2));
             let bias: Vec<f32> = (0..n).map(|i| i as f32 * 0.01 - 0.1).collect();
-            let packed = PackedBf16::pack(&w, n, k, Some(bias.clone()));
-            assert_eq!(packed.unpack(), w);
             let (af, wf) = (widen(&a), widen(&w));
             for path in GemmPath::available().into_iter().filter(|&p| p != GemmPath::Portable) {
+                let packed = PackedBf16::for_path(path, &w, n, k, Some(bias.clone()));
+                assert_eq!(packed.unpack(), w);
                 for threads in [1, 2] {
                     let mut out = vec![0u16; m * n];
                     packed.matmul(path, &a, m, &mut out, threads);
@@ -470,6 +566,16 @@ mod tests {
                     }
                 }
             }
+        }
+    }
+
+    #[test]
+    fn a_library_named_by_a4a_mkl_lib_is_opened() {
+        // tests/install_mkl.sh runs the suite with A4A_MKL_LIB set: a library that fails to open
+        // must fail here, not silently leave its path untested.
+        if std::env::var_os("A4A_MKL_LIB").is_some() {
+            assert!(GemmPath::Mkl.supported(), "A4A_MKL_LIB is set but does not open");
+            assert!(GemmPath::available().contains(&GemmPath::Mkl));
         }
     }
 
