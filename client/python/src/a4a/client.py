@@ -1,7 +1,7 @@
 """Synchronous and asyncio clients of the ``a4a.v1.PolicyService``.
 
 Both have the same methods; :class:`AsyncClient`'s are coroutines (and ``predict_stream`` an async
-iterator). Arrays go in and come out as numpy; errors are the typed exceptions of
+iterator, ``session`` an awaitable async context manager). Arrays go in and come out as numpy; errors are the typed exceptions of
 :mod:`a4a.errors`.
 """
 
@@ -26,6 +26,7 @@ from a4a._types import (
     point_tracks_proto,
     stream_event_from_proto,
 )
+from a4a.session import AsyncSession, AsyncSessionOpener, RtcOptions, Session, SessionMode, open_request
 from a4a.v1 import policy_pb2 as pb
 from a4a.v1 import policy_pb2_grpc as pb_grpc
 
@@ -267,6 +268,47 @@ class Client:
         )
         return affordance_from_proto(self._call(self._stub.PredictAffordance, req, timeout))
 
+    def session(
+        self,
+        model: str,
+        mode: SessionMode | str | int = SessionMode.CHUNK,
+        *,
+        control_period: float,
+        execution_steps: int = 0,
+        seed: int | None = None,
+        num_steps: int = 0,
+        rtc: RtcOptions | None = None,
+        ensemble_coeff: float = 0.0,
+        unnorm_key: str = "",
+        margin: int = 1,
+        timeout: float | None = None,
+    ) -> Session:
+        """Opens a robot control session (the ``Session`` stream) and waits for the server's
+        answer; use it as a context manager, which half-closes the stream on exit.
+
+        ``mode`` is ``"chunk"``, ``"rtc"`` (π0, π0.5), ``"ensemble"`` or ``"aligned"``;
+        ``control_period`` the robot's control period in seconds; ``execution_steps`` the actions
+        executed per chunk (0: the server's default); with ``seed``, observation ``sequence`` is
+        sampled with ``seed + sequence``; ``rtc`` and ``ensemble_coeff`` tune RTC and ENSEMBLE;
+        ``margin`` is the extra steps of :meth:`Session.tick`'s request trigger; ``timeout``
+        bounds the wait for the open (default: the client's timeout; the stream itself has no
+        deadline). A mode the model cannot do raises :class:`errors.FailedPrecondition`, an
+        unknown model :class:`errors.NotFound`, one session beyond the server's cap
+        :class:`errors.ResourceExhausted`.
+        """
+        req = open_request(
+            model,
+            mode,
+            control_period=control_period,
+            execution_steps=execution_steps,
+            seed=seed,
+            num_steps=num_steps,
+            rtc=rtc,
+            ensemble_coeff=ensemble_coeff,
+            unnorm_key=unnorm_key,
+        )
+        return Session(self._stub, req, metadata=self._metadata, timeout=self.timeout if timeout is None else timeout, margin=margin)
+
 
 class AsyncClient:
     """The asyncio twin of :class:`Client` (``grpc.aio``); same arguments, awaitable methods."""
@@ -337,4 +379,20 @@ class AsyncClient:
         """Point tracks from a stage-one model; keyword arguments as :meth:`Client.predict_affordance`."""
         req = affordance_request(model, observation, points, valid, **options)
         return affordance_from_proto(await self._call(self._stub.PredictAffordance, req, timeout))
+
+    def session(
+        self,
+        model: str,
+        mode: SessionMode | str | int = SessionMode.CHUNK,
+        *,
+        control_period: float,
+        margin: int = 1,
+        timeout: float | None = None,
+        **options: Any,
+    ) -> AsyncSessionOpener:
+        """Opens a robot control session: ``async with client.session(...) as s`` (half-closed on
+        exit) or ``s = await client.session(...)``; arguments as :meth:`Client.session`."""
+        req = open_request(model, mode, control_period=control_period, **options)
+        wait = self.timeout if timeout is None else timeout
+        return AsyncSessionOpener(lambda: AsyncSession.open(self._stub, req, metadata=self._metadata, timeout=wait, margin=margin))
 

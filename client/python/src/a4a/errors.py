@@ -37,6 +37,11 @@ class InvalidResponse(A4AError):
     """The server's answer is not what the API promises."""
 
 
+class SessionClosed(A4AError):
+    """The session has ended without an error: the client closed it, or the server ended the
+    stream (it does so after the client's half-close)."""
+
+
 class InvalidArgument(A4AError):
     """The request is malformed; ``field`` names the offending field."""
 
