@@ -1,9 +1,11 @@
-"""Starts one a4a server for the test session: the tiny π0 and π0.5 checkpoints and a stage-one
-(affordance) π0, on free loopback ports. The server binary comes from ``A4A_SERVER_BIN`` or the
-repository's debug build (``$CARGO_TARGET_DIR``, default ``target/``)."""
+"""Starts the a4a servers of the test session on free loopback ports: the tiny π0 and π0.5
+checkpoints and a stage-one (affordance) π0; and, for the session cap, a tiny π0 that allows one
+session. The server binary comes from ``A4A_SERVER_BIN`` or the repository's debug build
+(``$CARGO_TARGET_DIR``, default ``target/``)."""
 
 from __future__ import annotations
 
+import contextlib
 import os
 import signal
 import socket
@@ -32,22 +34,16 @@ def _server_binary() -> Path:
     return target / "debug" / "a4a-server"
 
 
-@pytest.fixture(scope="session")
-def server(tmp_path_factory):
-    """The address (``host:port``) of a SERVING a4a server."""
+@contextlib.contextmanager
+def _serve(log: Path, models: list[str], extra: tuple[str, ...] | list[str] = ()):
+    """Runs the server on a free loopback port until it is SERVING; yields its address."""
     from a4a import Client
 
     binary = _server_binary()
     if not binary.is_file():
         pytest.fail(f"no server binary at {binary}: run `cargo build -p a4a-server` or set A4A_SERVER_BIN")
     addr = f"127.0.0.1:{_free_port()}"
-    log = tmp_path_factory.mktemp("server") / "server.log"
-    models = [
-        f"pi0_tiny={ROOT / 'fixtures/pi0/pi0_tiny'}",
-        f"pi05_tiny={ROOT / 'fixtures/pi0/pi05_tiny'}",
-        f"pi0_affordance={ROOT / 'fixtures/affordance/pi0_stage1'}",
-    ]
-    args = [str(binary), "serve", "--addr", addr, "--no-metrics", "--max-delay-ms", "2"]
+    args = [str(binary), "serve", "--addr", addr, "--no-metrics", "--max-delay-ms", "2", *extra]
     for m in models:
         args += ["--model", m]
     with open(log, "wb") as out:
@@ -75,6 +71,26 @@ def server(tmp_path_factory):
         except subprocess.TimeoutExpired:
             proc.kill()
             proc.wait()
+
+
+@pytest.fixture(scope="session")
+def server(tmp_path_factory):
+    """The address (``host:port``) of a SERVING a4a server."""
+    models = [
+        f"pi0_tiny={ROOT / 'fixtures/pi0/pi0_tiny'}",
+        f"pi05_tiny={ROOT / 'fixtures/pi0/pi05_tiny'}",
+        f"pi0_affordance={ROOT / 'fixtures/affordance/pi0_stage1'}",
+    ]
+    with _serve(tmp_path_factory.mktemp("server") / "server.log", models) as addr:
+        yield addr
+
+
+@pytest.fixture(scope="session")
+def one_session_server(tmp_path_factory):
+    """A second server, tiny π0 only, that allows a single open session (``--max-sessions 1``)."""
+    models = [f"pi0_tiny={ROOT / 'fixtures/pi0/pi0_tiny'}"]
+    with _serve(tmp_path_factory.mktemp("server1") / "server.log", models, ["--max-sessions", "1"]) as addr:
+        yield addr
 
 
 @pytest.fixture()
