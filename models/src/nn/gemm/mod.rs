@@ -346,19 +346,7 @@ impl PackedBf16 {
                 unsafe { self.run_panels(path, a, lda, m, p0..p1, out) }
             }
         };
-        if threads == 1 {
-            run(0);
-        } else {
-            // rayon's pool (the one candle's own kernels use): no thread start per product,
-            // which the many small products of a denoising step would feel.
-            rayon::scope(|s| {
-                for t in 1..threads {
-                    let run = &run;
-                    s.spawn(move |_| run(t));
-                }
-                run(0);
-            });
-        }
+        on_threads(threads, run);
     }
 
     /// The MKL product: column ranges over `threads`, each an F32 GEMM then the rounding.
@@ -382,17 +370,7 @@ impl PackedBf16 {
                 round_into(dst, row, self.bias.as_ref().map(|b| &b[c0..c1]));
             }
         };
-        if threads == 1 {
-            run(0);
-        } else {
-            rayon::scope(|s| {
-                for t in 1..threads {
-                    let run = &run;
-                    s.spawn(move |_| run(t));
-                }
-                run(0);
-            });
-        }
+        on_threads(threads, run);
     }
 
     /// Columns of panels `panels` of the product, every row.
@@ -480,6 +458,22 @@ impl PackedBf16 {
             }
         }
     }
+}
+
+/// Runs `run(0..threads)`, `run(0)` on the calling thread and the rest on rayon's pool (the one
+/// candle's own kernels use): no thread start per product, which the many small products of a
+/// denoising step would feel.
+fn on_threads(threads: usize, run: impl Fn(usize) + Sync) {
+    if threads <= 1 {
+        return run(0);
+    }
+    rayon::scope(|s| {
+        for t in 1..threads {
+            let run = &run;
+            s.spawn(move |_| run(t));
+        }
+        run(0);
+    });
 }
 
 /// F32 sums to BF16 bits, round to nearest even (NaN stays NaN), then the bias added in BF16
