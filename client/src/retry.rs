@@ -3,8 +3,9 @@
 //! Retried: `Predict`, `PredictAffordance`, `GetModel`, `ListModels` (a policy server keeps no
 //! state between them, so running one twice is harmless). Never retried: `PredictStream` and
 //! `Session`, whose messages the caller may already have acted on. Retried codes: UNAVAILABLE
-//! (the server is down, draining, or a proxy found no live replica: nginx answers 502, which
-//! gRPC reads as UNAVAILABLE), a call whose connection broke before its answer (the replica
+//! (the server is down, draining, or a proxy found no live replica; nginx's own 502 page reaches
+//! tonic as INTERNAL unless the proxy maps it to `grpc-status: 14`, as the configuration of
+//! `tests/scaleout.sh` does), a call whose connection broke before its answer (the replica
 //! died mid-call; tonic reports it as UNKNOWN or INTERNAL with the transport error as its
 //! source, unlike a status the server sent), and RESOURCE_EXHAUSTED only if asked for (an
 //! overloaded replica; another may have room, but retrying also adds load).
