@@ -3,6 +3,23 @@
 use super::{MR, NR};
 use std::arch::x86_64::*;
 
+/// Calls `kernel::<R>(args)` with the row count `rows` (1..=MR) as a constant, so that each tile
+/// height gets its accumulators in registers.
+macro_rules! by_rows {
+    ($rows:expr, $kernel:ident, $($arg:expr),*) => {
+        match $rows {
+            8 => $kernel::<8>($($arg),*),
+            7 => $kernel::<7>($($arg),*),
+            6 => $kernel::<6>($($arg),*),
+            5 => $kernel::<5>($($arg),*),
+            4 => $kernel::<4>($($arg),*),
+            3 => $kernel::<3>($($arg),*),
+            2 => $kernel::<2>($($arg),*),
+            _ => $kernel::<1>($($arg),*),
+        }
+    };
+}
+
 /// `tile[i][..] += Σ_p a[i][2p..2p+2] · panel[p]` for the first `rows ≤ MR` rows, BF16 products
 /// accumulated in F32.
 ///
@@ -18,18 +35,7 @@ pub(super) unsafe fn dot_tile(
     tile: &mut [[f32; NR]; MR],
 ) {
     // SAFETY: forwarded from the caller.
-    unsafe {
-        match rows {
-            8 => dot::<8>(a, lda, panel, pairs, tile),
-            7 => dot::<7>(a, lda, panel, pairs, tile),
-            6 => dot::<6>(a, lda, panel, pairs, tile),
-            5 => dot::<5>(a, lda, panel, pairs, tile),
-            4 => dot::<4>(a, lda, panel, pairs, tile),
-            3 => dot::<3>(a, lda, panel, pairs, tile),
-            2 => dot::<2>(a, lda, panel, pairs, tile),
-            _ => dot::<1>(a, lda, panel, pairs, tile),
-        }
-    }
+    unsafe { by_rows!(rows, dot, a, lda, panel, pairs, tile) }
 }
 
 #[target_feature(enable = "avx512f,avx512bf16")]
@@ -79,18 +85,7 @@ pub(super) unsafe fn widen_tile(
     tile: &mut [[f32; NR]; MR],
 ) {
     // SAFETY: forwarded from the caller.
-    unsafe {
-        match rows {
-            8 => widen::<8>(a, lda, panel, pairs, tile),
-            7 => widen::<7>(a, lda, panel, pairs, tile),
-            6 => widen::<6>(a, lda, panel, pairs, tile),
-            5 => widen::<5>(a, lda, panel, pairs, tile),
-            4 => widen::<4>(a, lda, panel, pairs, tile),
-            3 => widen::<3>(a, lda, panel, pairs, tile),
-            2 => widen::<2>(a, lda, panel, pairs, tile),
-            _ => widen::<1>(a, lda, panel, pairs, tile),
-        }
-    }
+    unsafe { by_rows!(rows, widen, a, lda, panel, pairs, tile) }
 }
 
 #[target_feature(enable = "avx512f")]
