@@ -184,5 +184,10 @@ async fn a_failed_reload_leaves_the_old_version_serving() {
 
     let e = admin.reload_models(pb::ReloadModelsRequest { models: vec!["nope".into()] }).await.unwrap_err();
     assert_eq!(e.code(), Code::NotFound, "{e:?}");
+
+    // A name given many times is reloaded (and its checkpoint read) once.
+    server.reloader().set_loader(Scripted::new(vec![Ok(versioned(Arc::new(Double::action()), "v1"))]));
+    let reloads = reload(&mut admin, &["m"; 1000]).await;
+    assert_eq!(reloads.iter().map(result).collect::<Vec<_>>(), [pb::ReloadResult::Unchanged]);
     server.shutdown().await.unwrap();
 }

@@ -154,10 +154,13 @@ impl Reloader {
     /// Reloads `names` (every model when empty), one after the other. Fails only for an unknown
     /// name (before anything is reloaded); per-model failures are in the reports.
     pub async fn reload(&self, names: &[String]) -> Result<Vec<Report>, ServeError> {
-        let names = if names.is_empty() { self.registry.names() } else { names.to_vec() };
+        let mut names = if names.is_empty() { self.registry.names() } else { names.to_vec() };
         for name in &names {
             self.registry.get(name)?;
         }
+        // A name given twice is reloaded once: each reload reads the whole checkpoint to hash it.
+        let mut seen = std::collections::HashSet::new();
+        names.retain(|n| seen.insert(n.clone()));
         let _one_at_a_time = self.running.lock().await;
         let mut reports = Vec::with_capacity(names.len());
         for name in names {
