@@ -16,7 +16,7 @@
 
 use candle_core::{CpuStorage, CustomOp1, DType, Layout, Result, Shape, Tensor};
 
-use super::cpu::{contiguous_f32, par_rows};
+use super::cpu::{contiguous_f32, par_chunks, par_rows, round_bf16, widen};
 use super::softmax::exp_nonpositive;
 
 /// Numerator coefficients of x, x³, …, x¹³.
@@ -105,10 +105,215 @@ pub fn gelu_tanh(xs: &Tensor) -> Result<Tensor> {
     apply(xs, &Gelu { name: "a4a-gelu-tanh", f: gelu_tanh_in_place }, Tensor::gelu)
 }
 
+/// `gelu_tanh(gate) · up` (Gemma's MLP: `act(gate_proj(x)) * up_proj(x)`) in one pass over both
+/// inputs, the roundings of the reference kept: for BF16 the GELU's output is rounded to BF16
+/// and the product computed in F32 and rounded again, as two PyTorch BF16 kernels in a row do.
+/// Against the three passes (and two widenings) of the composition it is a fifth of Gemma's
+/// non-GEMM time at π0's prefix length. F32 and BF16 on CPU; other dtypes and devices compose
+/// candle's ops.
+pub fn gelu_tanh_mul(gate: &Tensor, up: &Tensor) -> Result<Tensor> {
+    if gate.dims() != up.dims() || gate.dtype() != up.dtype() {
+        candle_core::bail!(
+            "gelu·up: gate {:?} {:?} and up {:?} {:?}",
+            gate.dims(),
+            gate.dtype(),
+            up.dims(),
+            up.dtype()
+        );
+    }
+    match (gate.device().is_cpu(), gate.dtype()) {
+        (true, DType::F32 | DType::BF16) => gate.contiguous()?.apply_op2_no_bwd(&up.contiguous()?, &GeluTanhMul),
+        _ => gelu_tanh(gate)? * up,
+    }
+}
+
+/// [`gelu_tanh_mul`] of the two halves of the last axis of `x` (`[.., 2F]` → `[.., F]`, gate
+/// first): the output of a fused gate/up projection, read in place.
+pub fn gelu_tanh_mul_halves(x: &Tensor) -> Result<Tensor> {
+    let width = x.dims().last().copied().unwrap_or(0);
+    if width % 2 == 1 {
+        candle_core::bail!("gelu·up: a fused gate/up output of odd width {width}");
+    }
+    match (x.device().is_cpu(), x.dtype()) {
+        (true, DType::F32 | DType::BF16) => x.contiguous()?.apply_op1_no_bwd(&GeluTanhMulHalves),
+        _ => {
+            let f = width / 2;
+            gelu_tanh_mul(&x.narrow(candle_core::D::Minus1, 0, f)?, &x.narrow(candle_core::D::Minus1, f, f)?)
+        }
+    }
+}
+
+struct GeluTanhMulHalves;
+
+impl CustomOp1 for GeluTanhMulHalves {
+    fn name(&self) -> &'static str {
+        "a4a-gelu-tanh-mul-halves"
+    }
+
+    fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> Result<(CpuStorage, Shape)> {
+        let Some((a, b)) = layout.contiguous_offsets() else {
+            candle_core::bail!("gelu·up: needs a contiguous input")
+        };
+        let mut dims = layout.dims().to_vec();
+        let Some(last) = dims.last_mut() else { candle_core::bail!("gelu·up: a scalar input") };
+        let f = *last / 2;
+        *last = f;
+        // Rows per thread task: about MIN_PER_THREAD outputs.
+        let per = (MIN_PER_THREAD / f.max(1)).max(1);
+        let out = match storage {
+            CpuStorage::BF16(x) => {
+                let x = &x[a..b];
+                let mut out = vec![half::bf16::ZERO; x.len() / 2];
+                par_chunks(&mut out, per * f, |c, rows| {
+                    for (r, o) in rows.chunks_exact_mut(f).enumerate() {
+                        let row = &x[(c * per + r) * 2 * f..(c * per + r + 1) * 2 * f];
+                        gelu_mul_bf16(&row[..f], &row[f..], o);
+                    }
+                });
+                CpuStorage::BF16(out)
+            }
+            CpuStorage::F32(x) => {
+                let x = &x[a..b];
+                let mut out = vec![0f32; x.len() / 2];
+                par_chunks(&mut out, per * f, |c, rows| {
+                    for (r, o) in rows.chunks_exact_mut(f).enumerate() {
+                        let row = &x[(c * per + r) * 2 * f..(c * per + r + 1) * 2 * f];
+                        o.copy_from_slice(&row[..f]);
+                        gelu_mul_f32(o, &row[f..]);
+                    }
+                });
+                CpuStorage::F32(out)
+            }
+            _ => candle_core::bail!("gelu·up: needs an F32 or BF16 input"),
+        };
+        Ok((out, Shape::from(dims)))
+    }
+}
+
+struct GeluTanhMul;
+
+impl candle_core::CustomOp2 for GeluTanhMul {
+    fn name(&self) -> &'static str {
+        "a4a-gelu-tanh-mul"
+    }
+
+    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
+        let (Some((a1, b1)), Some((a2, b2))) = (l1.contiguous_offsets(), l2.contiguous_offsets()) else {
+            candle_core::bail!("gelu·up: needs contiguous inputs");
+        };
+        let out = match (s1, s2) {
+            (CpuStorage::F32(g), CpuStorage::F32(u)) => {
+                let (g, u) = (&g[a1..b1], &u[a2..b2]);
+                let mut out = g.to_vec();
+                par_rows(&mut out, MIN_PER_THREAD, |i, chunk| {
+                    let u = &u[i * MIN_PER_THREAD..i * MIN_PER_THREAD + chunk.len()];
+                    gelu_mul_f32(chunk, u);
+                });
+                CpuStorage::F32(out)
+            }
+            (CpuStorage::BF16(g), CpuStorage::BF16(u)) => {
+                let (g, u) = (&g[a1..b1], &u[a2..b2]);
+                let mut out = vec![half::bf16::ZERO; g.len()];
+                par_chunks(&mut out, MIN_PER_THREAD, |i, chunk| {
+                    let at = i * MIN_PER_THREAD;
+                    gelu_mul_bf16(&g[at..at + chunk.len()], &u[at..at + chunk.len()], chunk);
+                });
+                CpuStorage::BF16(out)
+            }
+            _ => candle_core::bail!("gelu·up: F32 or BF16 inputs of one dtype"),
+        };
+        Ok((out, l1.shape().clone()))
+    }
+}
+
+fn gelu_mul_f32(gate: &mut [f32], up: &[f32]) {
+    gelu_tanh_in_place(gate);
+    for (g, &u) in gate.iter_mut().zip(up) {
+        *g *= u;
+    }
+}
+
+fn gelu_mul_bf16(gate: &[half::bf16], up: &[half::bf16], out: &mut [half::bf16]) {
+    #[cfg(target_arch = "x86_64")]
+    if std::is_x86_feature_detected!("avx512f") {
+        // SAFETY: the CPU has AVX-512F.
+        return unsafe { gelu_mul_bf16_avx512(gate, up, out) };
+    }
+    gelu_mul_bf16_body(gate, up, out)
+}
+
+/// The same loop compiled for AVX-512 (the build's baseline is SSE2).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn gelu_mul_bf16_avx512(gate: &[half::bf16], up: &[half::bf16], out: &mut [half::bf16]) {
+    gelu_mul_bf16_body(gate, up, out)
+}
+
+#[inline(always)]
+fn gelu_mul_bf16_body(gate: &[half::bf16], up: &[half::bf16], out: &mut [half::bf16]) {
+    const BLOCK: usize = 256;
+    let mut buf = [0f32; BLOCK];
+    for ((g, u), o) in gate.chunks(BLOCK).zip(up.chunks(BLOCK)).zip(out.chunks_mut(BLOCK)) {
+        let buf = &mut buf[..g.len()];
+        for (b, &g) in buf.iter_mut().zip(g) {
+            *b = widen(g.to_bits());
+        }
+        gelu_tanh_in_place(buf);
+        for ((o, &b), &u) in o.iter_mut().zip(buf.iter()).zip(u) {
+            *o = half::bf16::from_bits(round_bf16(widen(round_bf16(b)) * widen(u.to_bits())));
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
     use candle_core::Device;
+
+    #[test]
+    fn bf16_rounding_matches_half() {
+        let mut s = 1u64;
+        for _ in 0..200_000 {
+            s = s.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            let x = f32::from_bits((s >> 32) as u32);
+            assert_eq!(round_bf16(x), half::bf16::from_f32(x).to_bits(), "{x:e} ({:#x})", x.to_bits());
+        }
+        for x in [0.0, -0.0, f32::INFINITY, f32::NEG_INFINITY, f32::MAX, f32::MIN_POSITIVE, 1.0 + f32::EPSILON] {
+            assert_eq!(round_bf16(x), half::bf16::from_f32(x).to_bits(), "{x:e}");
+        }
+    }
+
+    /// The fused op gives exactly what the composition of the reference's two kernels gives.
+    #[test]
+    fn gelu_mul_equals_the_composition_bit_for_bit() -> Result<()> {
+        let dev = Device::Cpu;
+        // Large enough for the threaded path, with a ragged last chunk.
+        for shape in [(3, 7), (5, 40_001)] {
+            let gate = (Tensor::randn(0f32, 3., shape, &dev)?).to_dtype(DType::BF16)?;
+            let up = (Tensor::randn(0f32, 3., shape, &dev)?).to_dtype(DType::BF16)?;
+            let want = (gelu_tanh(&gate)?.to_dtype(DType::F32)? * up.to_dtype(DType::F32)?)?.to_dtype(DType::BF16)?;
+            let got = gelu_tanh_mul(&gate, &up)?;
+            assert_eq!(got.dtype(), DType::BF16);
+            let (got, want) =
+                (got.flatten_all()?.to_vec1::<half::bf16>()?, want.flatten_all()?.to_vec1::<half::bf16>()?);
+            assert!(got.iter().zip(&want).all(|(a, b)| a.to_bits() == b.to_bits()), "{shape:?}");
+            let (gate, up) = (gate.to_dtype(DType::F32)?, up.to_dtype(DType::F32)?);
+            let want = (gelu_tanh(&gate)? * &up)?.flatten_all()?.to_vec1::<f32>()?;
+            let got = gelu_tanh_mul(&gate, &up)?.flatten_all()?.to_vec1::<f32>()?;
+            assert_eq!(got, want, "{shape:?} f32");
+        }
+        assert!(gelu_tanh_mul(&Tensor::zeros(3, DType::F32, &dev)?, &Tensor::zeros(4, DType::F32, &dev)?).is_err());
+        // The halves of one fused output give the same bits.
+        for dtype in [DType::BF16, DType::F32] {
+            let x = Tensor::randn(0f32, 3., (2, 700, 64), &dev)?.to_dtype(dtype)?;
+            let want = gelu_tanh_mul(&x.narrow(2, 0, 32)?, &x.narrow(2, 32, 32)?)?.to_dtype(DType::F32)?;
+            let got = gelu_tanh_mul_halves(&x)?;
+            assert_eq!(got.dims(), &[2, 700, 32]);
+            assert_eq!(got.to_dtype(DType::F32)?.to_vec3::<f32>()?, want.to_vec3::<f32>()?, "{dtype:?}");
+        }
+        assert!(gelu_tanh_mul_halves(&Tensor::zeros((2, 3), DType::F32, &dev)?).is_err());
+        Ok(())
+    }
 
     #[test]
     fn erf_matches_the_exact_function() {

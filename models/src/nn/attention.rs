@@ -1,8 +1,10 @@
 //! Scaled dot-product attention over an explicit additive mask, with grouped/multi-query K/V,
 //! and the big_vision block-mask scheme (`make_att_2d_masks`) used by prefix-LM models.
 
-use candle_core::{DType, Device, Result, Tensor};
+use candle_core::{CpuStorage, CustomOp2, DType, Device, Layout, Result, Shape, Tensor};
+use half::slice::HalfFloatSliceExt;
 
+use super::gemm::{self, GemmPath, PackedBf16};
 use super::softmax::softmax_last_dim;
 
 /// Additive value of a masked position (openpi's `OPENPI_ATTENTION_MASK_VALUE`); finite so that
@@ -35,7 +37,9 @@ pub fn attention(q: &Tensor, k: &Tensor, v: &Tensor, mask: Option<&Tensor>, scal
     let q = q.contiguous()?.reshape((b_sz, n_kv_heads, n_rep * q_len, head_dim))?;
     // The reference scales the product (`q @ kᵀ * scaling`); scaling q instead is bit-identical
     // when the scale is a power of two (Gemma's 1/16) and touches fewer values.
-    let scores = if is_power_of_two(scale) { (q * scale)?.matmul(&k.t()?)? } else { (q.matmul(&k.t()?)? * scale)? };
+    let k = k.contiguous()?;
+    let scores =
+        if is_power_of_two(scale) { product(&(q * scale)?, &k, true)? } else { (product(&q, &k, true)? * scale)? };
     let scores = match mask {
         Some(mask) => scores
             .reshape((b_sz, n_kv_heads, n_rep, q_len, kv_len))?
@@ -44,11 +48,72 @@ pub fn attention(q: &Tensor, k: &Tensor, v: &Tensor, mask: Option<&Tensor>, scal
         None => scores,
     };
     let probs = softmax_last_dim(&scores)?;
-    probs.matmul(&v.contiguous()?)?.reshape((b_sz, n_heads, q_len, head_dim))?.transpose(1, 2)?.reshape((
+    product(&probs, &v.contiguous()?, false)?.reshape((b_sz, n_heads, q_len, head_dim))?.transpose(1, 2)?.reshape((
         b_sz,
         q_len,
         n_heads * head_dim,
     ))
+}
+
+/// `a · bᵀ` (`transpose_b`, `b` `[.., N, K]`) or `a · b` (`b` `[.., K, N]`) over the leading
+/// axes of contiguous `a` `[.., M, K]` and `b`: for BF16 on a CPU with a packed path, the packed
+/// kernel with `b` packed per call (one F32 sum rounded once, as the references' BF16 `matmul`),
+/// else candle's matmul.
+fn product(a: &Tensor, b: &Tensor, transpose_b: bool) -> Result<Tensor> {
+    match gemm::activation_path() {
+        Some(path) if a.dtype() == DType::BF16 && b.dtype() == DType::BF16 && a.device().is_cpu() => {
+            a.contiguous()?.apply_op2_no_bwd(b, &ActivationProduct { path, transpose_b })
+        }
+        _ if transpose_b => a.matmul(&b.t()?),
+        _ => a.matmul(b),
+    }
+}
+
+/// [`product`]'s packed form.
+struct ActivationProduct {
+    path: GemmPath,
+    transpose_b: bool,
+}
+
+impl CustomOp2 for ActivationProduct {
+    fn name(&self) -> &'static str {
+        "packed-bf16-product"
+    }
+
+    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
+        let (CpuStorage::BF16(a), CpuStorage::BF16(b), Some((a0, a1)), Some((b0, b1))) =
+            (s1, s2, l1.contiguous_offsets(), l2.contiguous_offsets())
+        else {
+            candle_core::bail!("{}: needs contiguous BF16 operands", self.name());
+        };
+        let (da, db) = (l1.dims(), l2.dims());
+        let rank = da.len();
+        if rank < 2 || db.len() != rank || da[..rank - 2] != db[..rank - 2] {
+            candle_core::bail!("{}: operands of shapes {da:?} and {db:?}", self.name());
+        }
+        let (m, k) = (da[rank - 2], da[rank - 1]);
+        let (n, kb) = if self.transpose_b { (db[rank - 2], db[rank - 1]) } else { (db[rank - 1], db[rank - 2]) };
+        if kb != k {
+            candle_core::bail!(
+                "{}: operands of shapes {da:?} and {db:?} (transposed: {})",
+                self.name(),
+                self.transpose_b
+            );
+        }
+        let (a, b): (&[u16], &[u16]) = (a[a0..a1].reinterpret_cast(), b[b0..b1].reinterpret_cast());
+        let batches: usize = da[..rank - 2].iter().product();
+        let mut out = vec![half::bf16::ZERO; batches * m * n];
+        let threads = candle_core::utils::get_num_threads();
+        for (i, out) in out.chunks_exact_mut((m * n).max(1)).enumerate().take(batches) {
+            let bi = &b[i * n * k..(i + 1) * n * k];
+            let packed =
+                if self.transpose_b { PackedBf16::pack(bi, n, k, None) } else { PackedBf16::pack_kn(bi, k, n).into() };
+            packed.matmul(self.path, &a[i * m * k..(i + 1) * m * k], m, out.reinterpret_cast_mut(), threads);
+        }
+        let mut dims = da.to_vec();
+        dims[rank - 1] = n;
+        Ok((CpuStorage::BF16(out), Shape::from(dims)))
+    }
 }
 
 fn is_power_of_two(x: f64) -> bool {
@@ -117,6 +182,27 @@ mod tests {
         let want = candle_nn::ops::softmax_last_dim(&w)?.matmul(&v4)?.transpose(1, 2)?.reshape((2, 3, 32))?;
         let diff = (got - want)?.abs()?.max_all()?.to_scalar::<f32>()?;
         assert!(diff < 1e-6, "{diff}");
+        Ok(())
+    }
+
+    /// BF16 products on the packed path equal F32 products of the same BF16 values rounded once.
+    #[test]
+    fn bf16_products_round_once_on_every_layout() -> Result<()> {
+        let dev = Device::Cpu;
+        let a = Tensor::randn(0f32, 1., (2, 3, 37, 65), &dev)?.to_dtype(DType::BF16)?;
+        let bt = Tensor::randn(0f32, 1., (2, 3, 41, 65), &dev)?.to_dtype(DType::BF16)?;
+        let bn = Tensor::randn(0f32, 1., (2, 3, 65, 41), &dev)?.to_dtype(DType::BF16)?;
+        for (b, transpose) in [(&bt, true), (&bn, false)] {
+            let got = product(&a, b, transpose)?;
+            assert_eq!(got.dims(), &[2, 3, 37, 41]);
+            let (a32, b32) = (a.to_dtype(DType::F32)?, b.to_dtype(DType::F32)?);
+            let want = if transpose { a32.matmul(&b32.t()?)? } else { a32.matmul(&b32)? };
+            let err = (got.to_dtype(DType::F32)? - &want)?.abs()?;
+            // One BF16 rounding: 2⁻⁸ of the value, plus F32 summation order.
+            let bound = ((want.abs()? * (1.0 / 256.0))? + 1e-4)?;
+            assert_eq!((err.ge(&bound)?).to_dtype(DType::F32)?.sum_all()?.to_scalar::<f32>()?, 0.0, "{transpose}");
+        }
+        assert!(product(&a, &bn, true).is_err());
         Ok(())
     }
 

@@ -36,3 +36,43 @@ pub(crate) fn par_rows(data: &mut [f32], row: usize, f: impl Fn(usize, &mut [f32
         }
     });
 }
+
+/// [`par_rows`] for any element type, on rayon's pool (the one candle's kernels use: no thread
+/// start per call).
+pub(crate) fn par_chunks<T: Send>(data: &mut [T], row: usize, f: impl Fn(usize, &mut [T]) + Sync) {
+    let row = row.max(1);
+    let rows = data.len().div_ceil(row);
+    let threads = candle_core::utils::get_num_threads().min(rows.max(1));
+    if threads <= 1 {
+        for (k, r) in data.chunks_mut(row).enumerate() {
+            f(k, r);
+        }
+        return;
+    }
+    let per = rows.div_ceil(threads).max(1);
+    rayon::scope(|s| {
+        for (c, chunk) in data.chunks_mut(per * row).enumerate() {
+            let f = &f;
+            s.spawn(move |_| {
+                for (k, r) in chunk.chunks_mut(row).enumerate() {
+                    f(c * per + k, r);
+                }
+            });
+        }
+    });
+}
+
+/// BF16 bits to F32 (exact).
+#[inline(always)]
+pub(crate) fn widen(bits: u16) -> f32 {
+    f32::from_bits((bits as u32) << 16)
+}
+
+/// F32 to BF16 bits, round to nearest even; NaN stays a (quiet) NaN: `half::bf16::from_f32`
+/// without its branches, so that loops over it vectorise.
+#[inline(always)]
+pub(crate) fn round_bf16(x: f32) -> u16 {
+    let b = x.to_bits();
+    let rounded = (b.wrapping_add(0x7fff + ((b >> 16) & 1)) >> 16) as u16;
+    if x.is_nan() { ((b >> 16) | 0x40) as u16 } else { rounded }
+}

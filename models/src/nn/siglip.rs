@@ -76,11 +76,16 @@ impl Embeddings {
     }
 }
 
+/// The q, k and v projections: one stacked product where the GEMM path allows it, else three.
+#[derive(Debug, Clone)]
+enum Qkv {
+    Fused(Linear),
+    Separate([Linear; 3]),
+}
+
 #[derive(Debug, Clone)]
 struct SelfAttention {
-    q_proj: Linear,
-    k_proj: Linear,
-    v_proj: Linear,
+    qkv: Qkv,
     out_proj: Linear,
     num_heads: usize,
     head_dim: usize,
@@ -89,10 +94,13 @@ struct SelfAttention {
 impl SelfAttention {
     fn new(cfg: &VisionConfig, vb: VarBuilder) -> Result<Self> {
         let h = cfg.hidden_size;
+        let parts = [linear(h, h, vb.pp("q_proj"))?, linear(h, h, vb.pp("k_proj"))?, linear(h, h, vb.pp("v_proj"))?];
+        let qkv = match Linear::fused(&[&parts[0], &parts[1], &parts[2]]) {
+            Some(fused) => Qkv::Fused(fused),
+            None => Qkv::Separate(parts),
+        };
         Ok(SelfAttention {
-            q_proj: linear(h, h, vb.pp("q_proj"))?,
-            k_proj: linear(h, h, vb.pp("k_proj"))?,
-            v_proj: linear(h, h, vb.pp("v_proj"))?,
+            qkv,
             out_proj: linear(h, h, vb.pp("out_proj"))?,
             num_heads: cfg.num_attention_heads,
             head_dim: h / cfg.num_attention_heads,
@@ -102,11 +110,18 @@ impl SelfAttention {
 
 impl Module for SelfAttention {
     fn forward(&self, xs: &Tensor) -> Result<Tensor> {
-        let (b_sz, seq_len, _) = xs.dims3()?;
+        let (b_sz, seq_len, width) = xs.dims3()?;
         let heads = |t: Tensor| t.reshape((b_sz, seq_len, self.num_heads, self.head_dim))?.transpose(1, 2);
-        let q = heads(self.q_proj.forward(xs)?)?;
-        let k = heads(self.k_proj.forward(xs)?)?.contiguous()?;
-        let v = heads(self.v_proj.forward(xs)?)?;
+        let [q, k, v] = match &self.qkv {
+            Qkv::Fused(qkv) => {
+                let all = qkv.forward(xs)?;
+                [0, 1, 2].map(|i| all.narrow(2, i * width, width))
+            }
+            Qkv::Separate(parts) => [0, 1, 2].map(|i| parts[i].forward(xs)),
+        };
+        let q = heads(q?)?;
+        let k = heads(k?)?.contiguous()?;
+        let v = heads(v?)?;
         let ys = attention(&q, &k, &v, None, (self.head_dim as f64).powf(-0.5))?;
         self.out_proj.forward(&ys)
     }

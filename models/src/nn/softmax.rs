@@ -8,7 +8,7 @@
 
 use candle_core::{CpuStorage, CustomOp1, DType, Layout, Result, Shape, Tensor};
 
-use super::cpu::contiguous_f32;
+use super::cpu::{contiguous_f32, par_chunks, round_bf16, widen};
 
 /// Below this, `exp` underflows F32's normal range; the result is flushed to 0, so masked
 /// logits (-2.38e38) still get exactly zero weight.
@@ -82,20 +82,48 @@ impl CustomOp1 for SoftmaxLastDim {
     }
 
     fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> Result<(CpuStorage, Shape)> {
-        let src = contiguous_f32(storage, layout, self.name())?;
         let dim = layout.shape().dims().last().copied().unwrap_or(1).max(1);
-        let mut dst = vec![0f32; src.len()];
-        for (s, d) in src.chunks_exact(dim).zip(dst.chunks_exact_mut(dim)) {
-            softmax_row(s, d);
+        // Rows per thread task: about 32k values.
+        let per = (1 << 15) / dim + 1;
+        if let (CpuStorage::BF16(src), Some((a, b))) = (storage, layout.contiguous_offsets()) {
+            // Widened per row, rounded once: the F32 softmax of the BF16 values, as the
+            // references' `softmax(w, dtype=float32).to(bfloat16)`.
+            let src = &src[a..b];
+            let mut dst = vec![half::bf16::ZERO; src.len()];
+            par_chunks(&mut dst, per * dim, |c, rows| {
+                let mut wide = vec![0f32; dim];
+                let mut probs = vec![0f32; dim];
+                for (r, d) in rows.chunks_exact_mut(dim).enumerate() {
+                    let s = &src[(c * per + r) * dim..(c * per + r + 1) * dim];
+                    for (w, v) in wide.iter_mut().zip(s) {
+                        *w = widen(v.to_bits());
+                    }
+                    softmax_row(&wide, &mut probs);
+                    for (d, &p) in d.iter_mut().zip(&probs) {
+                        *d = half::bf16::from_bits(round_bf16(p));
+                    }
+                }
+            });
+            return Ok((CpuStorage::BF16(dst), layout.shape().clone()));
         }
+        let src = contiguous_f32(storage, layout, self.name())?;
+        let mut dst = vec![0f32; src.len()];
+        par_chunks(&mut dst, per * dim, |c, rows| {
+            for (r, d) in rows.chunks_exact_mut(dim).enumerate() {
+                softmax_row(&src[(c * per + r) * dim..(c * per + r + 1) * dim], d);
+            }
+        });
         Ok((CpuStorage::F32(dst), layout.shape().clone()))
     }
 }
 
 /// Softmax over the last axis, accumulated in F32 whatever `xs`'s dtype (the result has `xs`'s
-/// dtype): the vectorisable kernel on CPU, candle's elsewhere.
+/// dtype): the vectorisable kernel on CPU (BF16 and F32 read as they are), candle's elsewhere.
 pub fn softmax_last_dim(xs: &Tensor) -> Result<Tensor> {
     let dtype = xs.dtype();
+    if xs.device().is_cpu() && matches!(dtype, DType::BF16 | DType::F32) {
+        return xs.contiguous()?.apply_op1_no_bwd(&SoftmaxLastDim);
+    }
     let xs32 = xs.to_dtype(DType::F32)?;
     let probs = if xs.device().is_cpu() {
         xs32.contiguous()?.apply_op1_no_bwd(&SoftmaxLastDim)?
@@ -133,6 +161,13 @@ mod tests {
         let xs = (xs + Tensor::from_vec(mask, (3, 5, 37), &dev)?)?;
         let d = (softmax_last_dim(&xs)? - candle_nn::ops::softmax_last_dim(&xs)?)?.abs()?.flatten_all()?.max(0)?;
         assert!(d.to_scalar::<f32>()? < 5e-7, "{d}");
+        // BF16: the F32 softmax of the widened values, rounded once; rows split over threads.
+        let big = Tensor::randn(0f32, 3., (300, 517), &dev)?.to_dtype(DType::BF16)?;
+        let want = softmax_last_dim(&big.to_dtype(DType::F32)?)?.to_dtype(DType::BF16)?;
+        let got = softmax_last_dim(&big)?;
+        assert_eq!(got.dtype(), DType::BF16);
+        let same = got.flatten_all()?.to_vec1::<half::bf16>()? == want.flatten_all()?.to_vec1::<half::bf16>()?;
+        assert!(same, "BF16 softmax differs from the rounded F32 softmax");
         Ok(())
     }
 }

@@ -18,8 +18,8 @@
 //! rounding), which is what the references' BF16 `nn.Linear` computes: fusing it before the one
 //! rounding moved OpenVLA's tiny BF16 fixture further from its reference (14 of 21 action tokens
 //! agreed instead of 18). Blocking: each thread owns a range of column panels; over it, row blocks of
-//! [`MC`] rows and K blocks of [`KC`] values keep the activation block in L2 and the panel slice
-//! in L1; the register tile is [`MR`] rows × [`NR`] columns (16 accumulators). Measured on the
+//! [`MC`] rows, groups of [`PG`] panels and K blocks of [`KC`] values keep the activation block
+//! and the group's partial sums in L2 and the panel slice in L1; the register tile is [`MR`] rows × [`NR`] columns (16 accumulators). Measured on the
 //! CPUs here in `docs/benchmarks.md` (`cargo run --release -p a4a-models --example gemm_bench`).
 //!
 //! `A4A_GEMM=auto|mkl|avx512bf16|avx512|portable` overrides the choice (a path the CPU cannot run is
@@ -39,6 +39,9 @@ pub const MR: usize = 8;
 const MC: usize = 128;
 /// K values per cache block (even).
 const KC: usize = 512;
+/// Column panels per group: the F32 partial sums of a row block over a group (MC × PG × NR,
+/// 256 KB) stay in L2 between its K blocks, as do the activation block and the panels' slices.
+const PG: usize = 16;
 
 /// The kernel BF16 linear layers run on.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -150,6 +153,19 @@ fn amx_bf16() -> bool {
     })
 }
 
+/// The packed path that products of two BF16 activations (attention's `Q·Kᵀ` and `P·V`, whose
+/// right operand is packed per call) run on, or `None` where they stay candle's: the process
+/// path, except that MKL hosts use the packed AVX-512 kernels (MKL reads the row-major operand
+/// and would gain nothing at attention's sizes).
+pub fn activation_path() -> Option<GemmPath> {
+    match path() {
+        GemmPath::Portable => None,
+        GemmPath::Mkl if GemmPath::Avx512Bf16.supported() => Some(GemmPath::Avx512Bf16),
+        GemmPath::Mkl => GemmPath::Avx512.supported().then_some(GemmPath::Avx512),
+        p => Some(p),
+    }
+}
+
 /// The CPU's brand string (`cpuid` leaves 0x8000_0002..4), or the architecture's name.
 pub fn cpu_model() -> String {
     #[cfg(target_arch = "x86_64")]
@@ -224,23 +240,50 @@ impl PackedBf16 {
     /// few seconds).
     pub fn pack(w: &[u16], n: usize, k: usize, bias: Option<Vec<f32>>) -> Arc<PackedBf16> {
         assert_eq!(w.len(), n * k, "a weight of {n}×{k} needs {} values", n * k);
-        if let Some(b) = &bias {
-            assert_eq!(b.len(), n, "a bias of {n} outputs");
-        }
-        let kp2 = k.next_multiple_of(2);
-        let panels = n.div_ceil(NR);
-        let mut data = vec![0u16; panels * kp2 * NR];
-        let pack_panel = |p: usize, panel: &mut [u16]| {
+        Arc::new(PackedBf16::pack_with(n, k, bias, |p, panel| {
             for j in 0..NR.min(n - p * NR) {
                 let row = &w[(p * NR + j) * k..(p * NR + j + 1) * k];
                 for (kk, &v) in row.iter().enumerate() {
                     panel[(kk / 2) * 2 * NR + j * 2 + (kk & 1)] = v;
                 }
             }
-        };
+        }))
+    }
+
+    /// Packs the row-major `(k, n)` BF16 bits of `w` (the transposed layout: `V` of attention,
+    /// whose product `P · V` is `P · (Vᵀ)ᵀ`).
+    pub fn pack_kn(w: &[u16], k: usize, n: usize) -> PackedBf16 {
+        assert_eq!(w.len(), n * k, "a {k}×{n} operand needs {} values", n * k);
+        PackedBf16::pack_with(n, k, None, |p, panel| {
+            let cols = NR.min(n - p * NR);
+            for (kk, row) in w.chunks_exact(n).enumerate() {
+                let block = &mut panel[(kk / 2) * 2 * NR + (kk & 1)..];
+                for (j, &v) in row[p * NR..p * NR + cols].iter().enumerate() {
+                    block[j * 2] = v;
+                }
+            }
+        })
+    }
+
+    /// The panels filled by `pack_panel(p, panel)` (zeros where it writes nothing), in parallel
+    /// for large weights.
+    fn pack_with(n: usize, k: usize, bias: Option<Vec<f32>>, pack_panel: impl Fn(usize, &mut [u16]) + Sync) -> Self {
+        if let Some(b) = &bias {
+            assert_eq!(b.len(), n, "a bias of {n} outputs");
+        }
+        let kp2 = k.next_multiple_of(2);
+        let panels = n.div_ceil(NR);
+        let mut data = vec![0u16; panels * kp2 * NR];
         if panels > 0 && kp2 > 0 {
-            let threads = candle_core::utils::get_num_threads().clamp(1, panels);
+            // Small operands (attention's, packed per call) are not worth a thread.
+            let threads = if n * k < 1 << 18 { 1 } else { candle_core::utils::get_num_threads().clamp(1, panels) };
             let per = panels.div_ceil(threads);
+            if threads == 1 {
+                for (p, panel) in data.chunks_mut(kp2 * NR).enumerate() {
+                    pack_panel(p, panel);
+                }
+                return PackedBf16 { n, k, kp2, data, bias, row_major: false };
+            }
             std::thread::scope(|s| {
                 for (c, chunk) in data.chunks_mut(per * kp2 * NR).enumerate() {
                     let pack_panel = &pack_panel;
@@ -252,7 +295,7 @@ impl PackedBf16 {
                 }
             });
         }
-        Arc::new(PackedBf16 { n, k, kp2, data, bias, row_major: false })
+        PackedBf16 { n, k, kp2, data, bias, row_major: false }
     }
 
     /// The weight as `path` reads it: panels for the packed kernels, the row-major weight itself
@@ -266,6 +309,26 @@ impl PackedBf16 {
             assert_eq!(b.len(), n, "a bias of {n} outputs");
         }
         Arc::new(PackedBf16 { n, k, kp2: k, data: w.to_vec(), bias, row_major: true })
+    }
+
+    /// The weights of `parts` stacked along the outputs (`[W₁; W₂; …]`, one product for q/k/v or
+    /// gate/up), or `None` unless they share K and every part but the last fills whole panels
+    /// (then the stacked weight's panels are the parts' panels one after the other, and nothing
+    /// is re-packed). Biases are all there or all absent.
+    pub fn concat(parts: &[&PackedBf16]) -> Option<PackedBf16> {
+        let (first, last) = (parts.first()?, parts.last()?);
+        let whole = parts[..parts.len() - 1].iter().all(|p| p.n.is_multiple_of(NR));
+        if !whole || parts.iter().any(|p| p.k != first.k || p.row_major || p.bias.is_some() != first.bias.is_some()) {
+            return None;
+        }
+        let mut data = Vec::with_capacity(parts.iter().map(|p| p.data.len()).sum());
+        for p in parts {
+            data.extend_from_slice(&p.data);
+        }
+        let bias = first.bias.as_ref().map(|_| parts.iter().flat_map(|p| p.bias.iter().flatten().copied()).collect());
+        let n = parts.iter().map(|p| p.n).sum();
+        debug_assert!(last.n <= n);
+        Some(PackedBf16 { n, k: first.k, kp2: first.kp2, data, bias, row_major: false })
     }
 
     /// Output features.
@@ -334,15 +397,50 @@ impl PackedBf16 {
         } else {
             (a, k)
         };
-        let panels = n.div_ceil(NR);
+        self.split_panels(path, Lhs::Bf16(a), lda, m, Dst::Bf16(OutPtr(out.as_mut_ptr())), threads);
+    }
+
+    /// `out (m, n) = a (m, k) · Wᵀ + b` in F32: F32 activations against the weight widened to F32
+    /// in registers, F32 FMAs, nothing rounded. For layers the references run in F32 whose
+    /// weights are BF16 values (a BF16 checkpoint loaded into an F32 module): the same products
+    /// as an F32 GEMM (up to summation order) from half the memory.
+    ///
+    /// # Panics
+    /// When the CPU lacks AVX-512F (callers check [`GemmPath::Avx512`]`.supported()`), when the
+    /// weight was packed for MKL, or on a length mismatch.
+    pub fn matmul_f32(&self, a: &[f32], m: usize, out: &mut [f32], threads: usize) {
+        assert!(GemmPath::Avx512.supported(), "the F32 × BF16 GEMM needs AVX-512F");
+        assert!(!self.row_major, "a weight packed for MKL has no panels");
+        let (n, k) = (self.n, self.k);
+        assert_eq!(a.len(), m * k, "an input of {m}×{k}");
+        assert_eq!(out.len(), m * n, "an output of {m}×{n}");
+        if m == 0 || n == 0 {
+            return;
+        }
+        let padded;
+        let (a, lda) = if k % 2 == 1 {
+            let mut p = vec![0f32; m * (k + 1)];
+            for r in 0..m {
+                p[r * (k + 1)..r * (k + 1) + k].copy_from_slice(&a[r * k..(r + 1) * k]);
+            }
+            padded = p;
+            (&padded[..], k + 1)
+        } else {
+            (a, k)
+        };
+        self.split_panels(GemmPath::Avx512, Lhs::F32(a), lda, m, Dst::F32(OutPtr(out.as_mut_ptr())), threads);
+    }
+
+    /// Splits the column panels over `threads` and runs each range.
+    fn split_panels(&self, path: GemmPath, a: Lhs, lda: usize, m: usize, out: Dst, threads: usize) {
+        let panels = self.n.div_ceil(NR);
         let threads = threads.clamp(1, panels);
         let per = panels.div_ceil(threads);
-        let out = OutPtr(out.as_mut_ptr());
         let run = |t: usize| {
             let (p0, p1) = (t * per, ((t + 1) * per).min(panels));
             if p0 < p1 {
                 // SAFETY: the thread writes only the columns of its own panels, the path is
-                // supported (asserted above), and `out` holds m × n values.
+                // supported (asserted by the callers), and `out` holds m × n values.
                 unsafe { self.run_panels(path, a, lda, m, p0..p1, out) }
             }
         };
@@ -382,25 +480,29 @@ impl PackedBf16 {
     unsafe fn run_panels(
         &self,
         path: GemmPath,
-        a: &[u16],
+        a: Lhs,
         lda: usize,
         m: usize,
         panels: std::ops::Range<usize>,
-        out: OutPtr,
+        out: Dst,
     ) {
         let (n, kp2) = (self.n, self.kp2);
-        let (p0, width) = (panels.start, panels.len() * NR);
         let kblocks = kp2.div_ceil(KC);
-        // F32 partial sums of a row block between K blocks.
-        let mut partial = if kblocks > 1 { vec![0f32; MC.min(m) * width] } else { Vec::new() };
-        let mut widened = if path == GemmPath::Avx512 { vec![0f32; MC.min(m) * KC] } else { Vec::new() };
+        // F32 partial sums of a row block and a panel group between K blocks, tile by tile (a
+        // tile's rows side by side: rows a panel apart would each be another page).
+        let block_rows = MC.min(m);
+        let mut partial = if kblocks > 1 { vec![0f32; block_rows * PG.min(panels.len()) * NR] } else { Vec::new() };
+        // BF16 activations for the F32 kernel, widened once per cache block.
+        let widen_a = matches!(a, Lhs::Bf16(_)) && path == GemmPath::Avx512;
+        let mut widened = if widen_a { vec![0f32; MC.min(m) * KC] } else { Vec::new() };
         let mut tile = [[0f32; NR]; MR];
-        for r0 in (0..m).step_by(MC) {
-            let rows = MC.min(m - r0);
+        let groups = panels.clone().step_by(PG).map(|g| g..(g + PG).min(panels.end));
+        for (r0, group) in (0..m).step_by(MC).flat_map(|r0| groups.clone().map(move |g| (r0, g))) {
+            let (rows, p0) = (MC.min(m - r0), group.start);
             for kb in 0..kblocks {
                 let k0 = kb * KC;
                 let kc = KC.min(kp2 - k0);
-                if path == GemmPath::Avx512 {
+                if let (true, Lhs::Bf16(a)) = (widen_a, a) {
                     for r in 0..rows {
                         let src = &a[(r0 + r) * lda + k0..(r0 + r) * lda + k0 + kc];
                         for (d, &s) in widened[r * kc..(r + 1) * kc].iter_mut().zip(src) {
@@ -408,7 +510,7 @@ impl PackedBf16 {
                         }
                     }
                 }
-                for p in panels.clone() {
+                for p in group.clone() {
                     let panel = &self.data[p * kp2 * NR + k0 * NR..];
                     let cols = NR.min(n - p * NR);
                     for t0 in (0..rows).step_by(MR) {
@@ -417,7 +519,7 @@ impl PackedBf16 {
                             if kb == 0 {
                                 row.fill(0.0);
                             } else {
-                                let off = (t0 + i) * width + (p - p0) * NR;
+                                let off = ((p - p0) * block_rows + t0 + i) * NR;
                                 row.copy_from_slice(&partial[off..off + NR]);
                             }
                         }
@@ -425,31 +527,40 @@ impl PackedBf16 {
                         // slice holds kc/2 pair blocks; the caller vouches for the path.
                         #[cfg(target_arch = "x86_64")]
                         unsafe {
-                            match path {
-                                GemmPath::Avx512Bf16 => {
+                            match (path, a) {
+                                (_, Lhs::F32(a)) => {
+                                    let ap = a.as_ptr().add((r0 + t0) * lda + k0);
+                                    x86::widen_tile(tr, ap, lda, panel.as_ptr(), kc / 2, &mut tile)
+                                }
+                                (GemmPath::Avx512Bf16, Lhs::Bf16(a)) => {
                                     let ap = a.as_ptr().add((r0 + t0) * lda + k0);
                                     x86::dot_tile(tr, ap, lda, panel.as_ptr(), kc / 2, &mut tile)
                                 }
-                                GemmPath::Avx512 => {
+                                (GemmPath::Avx512, Lhs::Bf16(_)) => {
                                     let ap = widened.as_ptr().add(t0 * kc);
                                     x86::widen_tile(tr, ap, kc, panel.as_ptr(), kc / 2, &mut tile)
                                 }
-                                GemmPath::Portable | GemmPath::Mkl => unreachable!("checked by matmul"),
+                                (GemmPath::Portable | GemmPath::Mkl, _) => unreachable!("checked by matmul"),
                             }
                         }
                         #[cfg(not(target_arch = "x86_64"))]
                         unreachable!("no packed GEMM path off x86-64");
                         if kb + 1 == kblocks {
                             for (i, row) in tile.iter().enumerate().take(tr) {
+                                let offset = (r0 + t0 + i) * n + p * NR;
+                                let bias = self.bias.as_ref().map(|b| &b[p * NR..p * NR + cols]);
                                 // SAFETY: row r0+t0+i < m, columns p·NR..p·NR+cols < n are this
                                 // thread's.
-                                let dst = unsafe { out.slice((r0 + t0 + i) * n + p * NR, cols) };
-                                let bias = self.bias.as_ref().map(|b| &b[p * NR..p * NR + cols]);
-                                round_into(dst, &row[..cols], bias);
+                                match out {
+                                    Dst::Bf16(out) => {
+                                        round_into(unsafe { out.slice(offset, cols) }, &row[..cols], bias)
+                                    }
+                                    Dst::F32(out) => add_into(unsafe { out.slice(offset, cols) }, &row[..cols], bias),
+                                }
                             }
                         } else {
                             for (i, row) in tile.iter().enumerate().take(tr) {
-                                let off = (t0 + i) * width + (p - p0) * NR;
+                                let off = ((p - p0) * block_rows + t0 + i) * NR;
                                 partial[off..off + NR].copy_from_slice(row);
                             }
                         }
@@ -493,23 +604,55 @@ fn round_into(dst: &mut [u16], src: &[f32], bias: Option<&[f32]>) {
     }
 }
 
-#[derive(Clone, Copy)]
-struct OutPtr(*mut u16);
+/// F32 sums plus the F32 bias (the F32 `nn.Linear`).
+fn add_into(dst: &mut [f32], src: &[f32], bias: Option<&[f32]>) {
+    match bias {
+        None => dst.copy_from_slice(src),
+        Some(bias) => {
+            for ((d, &v), &b) in dst.iter_mut().zip(src).zip(bias) {
+                *d = v + b;
+            }
+        }
+    }
+}
 
-impl OutPtr {
+/// The activations of one product: BF16 bits or F32.
+#[derive(Clone, Copy)]
+enum Lhs<'a> {
+    Bf16(&'a [u16]),
+    F32(&'a [f32]),
+}
+
+/// The output of one product: BF16 bits (rounded once, then the bias) or F32.
+#[derive(Clone, Copy)]
+enum Dst {
+    Bf16(OutPtr<u16>),
+    F32(OutPtr<f32>),
+}
+
+struct OutPtr<T>(*mut T);
+
+impl<T> Clone for OutPtr<T> {
+    fn clone(&self) -> Self {
+        *self
+    }
+}
+impl<T> Copy for OutPtr<T> {}
+
+impl<T> OutPtr<T> {
     /// `len` values from `offset`.
     ///
     /// # Safety
     /// They lie inside the output and no other thread touches them meanwhile.
     #[allow(clippy::mut_from_ref)]
-    unsafe fn slice(&self, offset: usize, len: usize) -> &mut [u16] {
+    unsafe fn slice(&self, offset: usize, len: usize) -> &mut [T] {
         // SAFETY: forwarded from the caller.
         unsafe { std::slice::from_raw_parts_mut(self.0.add(offset), len) }
     }
 }
 // SAFETY: the threads of one product write disjoint columns (see `PackedBf16::matmul`).
-unsafe impl Send for OutPtr {}
-unsafe impl Sync for OutPtr {}
+unsafe impl<T> Send for OutPtr<T> {}
+unsafe impl<T> Sync for OutPtr<T> {}
 
 #[cfg(test)]
 mod tests {
@@ -557,6 +700,40 @@ mod tests {
                                 path.name()
                             );
                         }
+                    }
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn f32_activations_against_a_packed_weight_match_f64_to_f32_summation() {
+        if !GemmPath::Avx512.supported() {
+            return;
+        }
+        for &(m, n, k) in &[(1, 1, 1), (3, 33, 7), (9, 70, 1030), (17, 64, 2), (130, 40, 600), (2, 5, 1025)] {
+            let w = bf16_values(n * k, 2);
+            let a: Vec<f32> =
+                widen(&bf16_values(m * k, 1)).iter().enumerate().map(|(i, &v)| v as f32 + i as f32 * 1e-6).collect();
+            let bias: Vec<f32> = (0..n).map(|i| i as f32 * 0.0137 - 0.1).collect();
+            let wf = widen(&w);
+            let packed = PackedBf16::pack(&w, n, k, Some(bias.clone()));
+            for threads in [1, 2] {
+                let mut out = vec![f32::NAN; m * n];
+                packed.matmul_f32(&a, m, &mut out, threads);
+                for i in 0..m {
+                    for j in 0..n {
+                        let terms = (0..k).map(|kk| a[i * k + kk] as f64 * wf[j * k + kk]);
+                        let want = terms.clone().sum::<f64>() + bias[j] as f64;
+                        let magnitude = terms.map(f64::abs).sum::<f64>() + bias[j].abs() as f64;
+                        let got = out[i * n + j] as f64;
+                        // F32 accumulation: a few ulps of the sum of magnitudes, nothing rounded
+                        // to BF16.
+                        let tol = magnitude * 2f64.powi(-20) + 1e-30;
+                        assert!(
+                            (got - want).abs() <= tol,
+                            "{m}×{n}×{k} threads {threads} at ({i},{j}): {got} vs {want}"
+                        );
                     }
                 }
             }
