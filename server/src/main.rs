@@ -42,11 +42,42 @@ enum Command {
 
 /// Errors end the process with one line (the cause chain joined by `: `): anyhow's `Debug` form
 /// would add a backtrace whenever `RUST_BACKTRACE` is set, which helps no operator.
+/// How long mimalloc keeps freed pages before handing them back to the kernel, unless
+/// `MIMALLOC_PURGE_DELAY` says otherwise. Its default (1 s in mimalloc 3, 10 ms in 2) is shorter
+/// than the gaps in which π0's prefix-sized buffers lie unused (the ten expert steps, the time
+/// between two requests): they went back to the kernel and were page-faulted in again, zeroed
+/// huge page by huge page (13% of a real-size chunk in the kernel; one `bench` run took 921k page
+/// faults at 10 ms, 188k at 1 s, 100k at 10 s, 88k never purging). Ten seconds keep them across
+/// chunks and the requests of a control loop; an idle server (or a reload's old weights) still
+/// hands them back, after ten times that for arena memory.
+#[cfg(feature = "mimalloc")]
+const PURGE_DELAY_MS: std::ffi::c_long = 10_000;
+
+#[cfg(feature = "mimalloc")]
+fn tune_allocator() {
+    // `mi_option_purge_delay` in mimalloc's option enum (v2 and v3), which the Rust bindings do
+    // not name; checked against its documented defaults before it is changed.
+    const PURGE_DELAY: libmimalloc_sys::mi_option_t = 15;
+    if std::env::var_os("MIMALLOC_PURGE_DELAY").is_some() {
+        return;
+    }
+    // SAFETY: reading and setting an option has no preconditions.
+    unsafe {
+        if matches!(libmimalloc_sys::mi_option_get(PURGE_DELAY), 10 | 1000) {
+            libmimalloc_sys::mi_option_set(PURGE_DELAY, PURGE_DELAY_MS);
+        } else {
+            tracing::warn!("mimalloc's purge delay is not where this build expects it; left as it is");
+        }
+    }
+}
+
 fn main() -> std::process::ExitCode {
     tracing_subscriber::fmt()
         .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()))
         .with_writer(std::io::stderr)
         .init();
+    #[cfg(feature = "mimalloc")]
+    tune_allocator();
     match run(Cli::parse().command) {
         Ok(()) => std::process::ExitCode::SUCCESS,
         Err(e) => {
