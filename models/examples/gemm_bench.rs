@@ -2,7 +2,8 @@
 //! one after the other in one run: candle's own BF16 matmul (`portable`: both operands widened
 //! whole to F32 per call), the packed AVX-512F kernel (`avx512`: weights widened per register
 //! tile) and the packed `vdpbf16ps` kernel (`avx512bf16`), and candle's F32 matmul on the same
-//! values for the F32 GEMM's rate. Prints the CPU model, its features and the path the server
+//! values for the F32 GEMM's rate, and F32 activations against the packed weight (`f32×bf16`,
+//! the layers a reference keeps in F32 on a BF16 checkpoint). Prints the CPU model, its features and the path the server
 //! would take, then one line per shape: milliseconds (best of `ITERS`) and GFLOP/s per path.
 //!
 //!     cargo run --release -p a4a-models --example gemm_bench -- [ITERS]
@@ -56,6 +57,15 @@ fn main() -> anyhow::Result<()> {
         line += &format!(" f32 {:>7.1} ms {:>5.0} GF/s |", f32_s * 1e3, gflop / f32_s);
         let xv = x.to_vec2::<half::bf16>()?.concat();
         let wv = w.to_vec2::<half::bf16>()?.concat();
+        if GemmPath::Avx512.supported() {
+            // F32 activations against the packed BF16 weight (the layers a reference keeps F32 on
+            // a BF16 checkpoint): the same products as the F32 column, from half the bytes.
+            let packed = PackedBf16::pack(wv.reinterpret_cast(), n, k, None);
+            let xf = x32.to_vec2::<f32>()?.concat();
+            let mut out32 = vec![0f32; m * n];
+            let s = best_of(iters, || packed.matmul_f32(&xf, m, &mut out32, threads));
+            line += &format!(" f32×bf16 {:>7.1} ms {:>5.0} GF/s |", s * 1e3, gflop / s);
+        }
         let mut out = vec![0u16; m * n];
         for &path in &paths {
             let s = match path {

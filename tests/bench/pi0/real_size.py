@@ -6,6 +6,10 @@ reference virtualenv of tests/parity/pi0/requirements.txt.
     real_size.py lerobot --kind K --model DIR --inputs IN [--dtype bfloat16] [--iters N]
                  [--warmup N] [--threads N] [--actions OUT]
                                                   one JSON line: load s, peak RSS, s per chunk
+    real_size.py lerobot ... --pairs N --a4a 'CMD'
+                                                  interleaved: after the load, N rounds of one
+                                                  lerobot chunk then CMD (an `a4a-server bench`
+                                                  line), one JSON line per round and a summary
     real_size.py compare A B                      max |Δ| of `action` in two safetensors files
     real_size.py tag K=V... < JSON                adds fields to a4a-server bench's JSON line
     real_size.py table RESULTS.jsonl --model DIR [--peak-gflops G]
@@ -17,6 +21,12 @@ with the config's `dtype` set (bfloat16: lerobot's mixed layout, Gemma + expert 
 tower, projector and norms in F32). The median is the upper one for an even count, as
 `a4a-server bench` reports it (with 2 iterations: the slower). Load time is from_pretrained plus both processor pipelines;
 peak RSS is ru_maxrss, after the load and at the end.
+
+`--pairs` is for hosts whose speed drifts by tens of percent over minutes (shared vCPUs): two
+processes run one after the other cannot be compared there, so the loaded policy alternates with
+the a4a command round by round and each round's ratio compares chunks run seconds apart. The
+policy stays loaded (the construction's F32 memory handed back with malloc_trim) while the a4a
+process loads and runs: both fit at once on a 24 GB host, which two constructions would not.
 """
 import argparse
 import json
@@ -132,6 +142,9 @@ def cmd_lerobot(a):
                 times.append(time.perf_counter() - t)
             print(f"lerobot {a.kind} batch {state.shape[0]} iteration {i}: {time.perf_counter() - t:.2f} s",
                   file=sys.stderr, flush=True)
+    if a.pairs:
+        interleave(a, lambda: post(policy.predict_action_chunk(
+            pre({**raw, "observation.state": state.clone(), "task": list(tasks)}), noise=noise)), int(state.shape[0]))
     if a.actions:
         save_file({"action": actions.float().contiguous()}, a.actions, metadata={"format": "pt"})
     print(json.dumps({
@@ -142,6 +155,36 @@ def cmd_lerobot(a):
         "iters": len(times), "median_s": sorted(times)[len(times) // 2], "min_s": min(times), "times_s": times,
         "torch": torch.__version__,
     }), flush=True)
+
+
+def interleave(a, chunk, batch):
+    """`a.pairs` rounds of one timed lerobot chunk and one run of `a.a4a` (whose last JSON line
+    has a4a's chunk times); prints a line per round and the summary of the ratios."""
+    import ctypes
+    import shlex
+    import subprocess
+
+    import torch
+
+    ctypes.CDLL("libc.so.6").malloc_trim(0)
+    rounds = []
+    for r in range(a.pairs):
+        with torch.inference_mode():
+            t = time.perf_counter()
+            chunk()
+            ler = time.perf_counter() - t
+        run = subprocess.run(shlex.split(a.a4a), capture_output=True, text=True, check=True)
+        row = [json.loads(x) for x in run.stdout.splitlines() if x.strip().startswith("{")][-1]
+        line = {"round": r, "batch": batch, "lerobot_s": ler, "a4a_median_s": row["median_s"],
+                "a4a_min_s": row["min_s"], "ratio": row["median_s"] / ler,
+                "load": open("/proc/loadavg").read().split()[:3]}
+        rounds.append(line)
+        print(json.dumps(line), flush=True)
+    ratios = sorted(x["ratio"] for x in rounds)
+    print(json.dumps({"side": "interleaved", "batch": batch, "rounds": len(rounds),
+                      "ratio_median": ratios[len(ratios) // 2], "ratio_min": ratios[0], "ratio_max": ratios[-1],
+                      "lerobot_s": sorted(x["lerobot_s"] for x in rounds),
+                      "a4a_s": sorted(x["a4a_median_s"] for x in rounds)}), flush=True)
 
 
 def cmd_compare(a):
@@ -219,6 +262,8 @@ def main():
     p.add_argument("--warmup", type=int, default=1)
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--actions", help="write the last chunk's actions here (safetensors)")
+    p.add_argument("--pairs", type=int, default=0, help="interleaved rounds with --a4a after the timed chunks")
+    p.add_argument("--a4a", help="the a4a-server bench command line of one round")
     p = sub.add_parser("compare")
     p.add_argument("a")
     p.add_argument("b")

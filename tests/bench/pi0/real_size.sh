@@ -14,11 +14,14 @@
 # after, and the table (real_size.py table).
 #   bash tests/bench/pi0/real_size.sh [--kinds pi0,pi05] [--threads 2] [--iters 2]
 #        [--batches 1,4] [--portable-batches 1,4] [--lerobot-batches 1,4] [--no-f32] [--no-parity]
-#        [--no-split] [--profile]
+#        [--no-split] [--profile] [--interleave N]
+# --interleave N replaces the one-after-the-other runs by N interleaved rounds per batch size of
+# --batches (real_size.py lerobot --pairs): one lerobot chunk, then one a4a bench process (a
+# warm-up chunk and a timed one), the policy staying loaded; for hosts whose speed drifts.
 set -euo pipefail
 here="$(cd "$(dirname "$0")" && pwd)"
 root="$(cd "$here/../../.." && pwd)"
-kinds=pi0 threads=2 iters=2 batches=1,4 portable=1,4 lerobot=1,4 f32=1 parity=1 split=1 profile=0
+kinds=pi0 threads=2 iters=2 batches=1,4 portable=1,4 lerobot=1,4 f32=1 parity=1 split=1 profile=0 interleave=0
 while [ $# -gt 0 ]; do
   case "$1" in
     --kinds) kinds="$2"; shift ;;
@@ -31,6 +34,7 @@ while [ $# -gt 0 ]; do
     --no-parity) parity=0 ;;
     --no-split) split=0 ;;
     --profile) profile=1 ;;
+    --interleave) interleave="$2"; shift ;;
     *) echo "unknown argument $1" >&2; exit 2 ;;
   esac
   shift
@@ -95,6 +99,17 @@ for kind in ${kinds//,/ }; do
   all_batches=$(echo "$batches,$portable,$lerobot,1" | tr ',' '\n' | grep . | sort -nu | tr '\n' ' ')
   "$py" "$helper" inputs "$out" $all_batches >/dev/null
 
+  if [ "$interleave" -gt 0 ]; then
+    for b in ${batches//,/ }; do
+      need_memory 19
+      echo "-- interleaved: lerobot $kind bfloat16 and a4a bf16, batch $b, $interleave rounds ($(uptime | sed 's/.*load/load/'))"
+      timed "$py" "$helper" lerobot --kind "$kind" --model "$model" --inputs "$out/in_b$b.safetensors" \
+        --dtype bfloat16 --iters 1 --warmup 1 --threads "$threads" --pairs "$interleave" \
+        --a4a "$exe bench --model $model --inputs $out/in_b$b.safetensors --dtype bf16 --iters 1 --warmup 1" \
+        | grep '^{' | tee -a "$results"
+    done
+    continue
+  fi
   a4a() {  # gemm dtype batch
     need_memory $([ "$2" = f32 ] && echo 15 || echo 10)
     echo "-- a4a $kind dtype $2 A4A_GEMM=$1 batch $3 ($(uptime | sed 's/.*load/load/'))"
