@@ -15,30 +15,11 @@ pub(crate) fn contiguous_f32<'a>(s: &'a CpuStorage, l: &Layout, op: &str) -> Res
 /// thread count (`RAYON_NUM_THREADS` or the cores), so that an operator's per-model thread
 /// budget holds for these kernels too; inline when that count, or the row count, is one.
 pub(crate) fn par_rows(data: &mut [f32], row: usize, f: impl Fn(usize, &mut [f32]) + Sync) {
-    let row = row.max(1);
-    let rows = data.len() / row;
-    let threads = candle_core::utils::get_num_threads().min(rows.max(1));
-    if threads <= 1 {
-        for (k, r) in data.chunks_mut(row).enumerate() {
-            f(k, r);
-        }
-        return;
-    }
-    let per = rows.div_ceil(threads).max(1);
-    std::thread::scope(|s| {
-        for (c, chunk) in data.chunks_mut(per * row).enumerate() {
-            let f = &f;
-            s.spawn(move || {
-                for (k, r) in chunk.chunks_mut(row).enumerate() {
-                    f(c * per + k, r);
-                }
-            });
-        }
-    });
+    par_chunks(data, row, f)
 }
 
-/// [`par_rows`] for any element type, on rayon's pool (the one candle's kernels use: no thread
-/// start per call).
+/// [`par_rows`] for any element type, on rayon's pool (the one candle's kernels and the packed
+/// GEMM use: no thread start per call).
 pub(crate) fn par_chunks<T: Send>(data: &mut [T], row: usize, f: impl Fn(usize, &mut [T]) + Sync) {
     let row = row.max(1);
     let rows = data.len().div_ceil(row);

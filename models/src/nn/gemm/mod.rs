@@ -385,18 +385,8 @@ impl PackedBf16 {
         if path == GemmPath::Mkl {
             return self.matmul_mkl(a, m, out, threads);
         }
-        // An odd K reads its last value as a pair: give every row a zero after it.
-        let padded;
-        let (a, lda) = if k % 2 == 1 {
-            let mut p = vec![0u16; m * (k + 1)];
-            for r in 0..m {
-                p[r * (k + 1)..r * (k + 1) + k].copy_from_slice(&a[r * k..(r + 1) * k]);
-            }
-            padded = p;
-            (&padded[..], k + 1)
-        } else {
-            (a, k)
-        };
+        let padded = pad_odd_k(a, m, k);
+        let (a, lda) = padded.as_deref().map_or((a, k), |p| (p, k + 1));
         self.split_panels(path, Lhs::Bf16(a), lda, m, Dst::Bf16(OutPtr(out.as_mut_ptr())), threads);
     }
 
@@ -417,17 +407,8 @@ impl PackedBf16 {
         if m == 0 || n == 0 {
             return;
         }
-        let padded;
-        let (a, lda) = if k % 2 == 1 {
-            let mut p = vec![0f32; m * (k + 1)];
-            for r in 0..m {
-                p[r * (k + 1)..r * (k + 1) + k].copy_from_slice(&a[r * k..(r + 1) * k]);
-            }
-            padded = p;
-            (&padded[..], k + 1)
-        } else {
-            (a, k)
-        };
+        let padded = pad_odd_k(a, m, k);
+        let (a, lda) = padded.as_deref().map_or((a, k), |p| (p, k + 1));
         self.split_panels(GemmPath::Avx512, Lhs::F32(a), lda, m, Dst::F32(OutPtr(out.as_mut_ptr())), threads);
     }
 
@@ -569,6 +550,19 @@ impl PackedBf16 {
             }
         }
     }
+}
+
+/// The `m` rows of `a` (`k` values each) with a zero after each when `k` is odd (the kernels
+/// read K in pairs), or `None` when `k` is even and `a` serves as it is.
+fn pad_odd_k<T: Copy + Default>(a: &[T], m: usize, k: usize) -> Option<Vec<T>> {
+    if k.is_multiple_of(2) {
+        return None;
+    }
+    let mut p = vec![T::default(); m * (k + 1)];
+    for (dst, src) in p.chunks_exact_mut(k + 1).zip(a.chunks_exact(k)) {
+        dst[..k].copy_from_slice(src);
+    }
+    Some(p)
 }
 
 /// Runs `run(0..threads)`, `run(0)` on the calling thread and the rest on rayon's pool (the one
