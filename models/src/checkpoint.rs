@@ -44,6 +44,20 @@ pub fn read_tokenizer(path: &Path) -> Result<tokenizers::Tokenizer> {
     }
 }
 
+/// `tokenizer.encode(text, add_special_tokens)`, a panic of the `tokenizers` crate turned into an
+/// error: a post-processor template naming a special token the file does not define parses
+/// fine and panics at encode time (a map lookup), on a request, not at load.
+pub fn encode(tokenizer: &tokenizers::Tokenizer, text: &str, add_special_tokens: bool) -> Result<tokenizers::Encoding> {
+    let run = std::panic::AssertUnwindSafe(|| tokenizer.encode(text, add_special_tokens));
+    match std::panic::catch_unwind(run) {
+        Ok(Ok(encoding)) => Ok(encoding),
+        Ok(Err(e)) => Err(PolicyError::Tokenizer(e.to_string())),
+        Err(_) => Err(PolicyError::Tokenizer(
+            "the tokenizer failed on this text (its tokenizer.json names a token it does not define)".into(),
+        )),
+    }
+}
+
 /// The safetensors files of a model directory: `<stem>.safetensors`, or the shards listed in
 /// `<stem>.safetensors.index.json`.
 pub fn safetensors_files(dir: &Path, stem: &str) -> Result<Vec<PathBuf>> {

@@ -562,7 +562,7 @@ impl OctoPolicy {
 
     /// Token ids and mask of an instruction, padded to the model's length.
     pub fn tokenize(&self, text: &str) -> Result<TextKey> {
-        let enc = self.tokenizer.encode(text, true).map_err(|e| PolicyError::Tokenizer(e.to_string()))?;
+        let enc = crate::checkpoint::encode(&self.tokenizer, text, true)?;
         let n = self.settings.text_tokens;
         let mut ids: Vec<u32> = enc.get_ids().iter().copied().take(n).collect();
         let mut mask = vec![1u8; ids.len()];

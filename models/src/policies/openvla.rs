@@ -986,11 +986,7 @@ impl OpenVla {
         let mut ids: Vec<u32> = match instruction {
             Instruction::Text(text) => {
                 let prompt = format!("{PROMPT_PREFIX}{}{PROMPT_SUFFIX}", text.to_lowercase());
-                self.tokenizer
-                    .encode(prompt, true)
-                    .map_err(|e| PolicyError::Tokenizer(e.to_string()))?
-                    .get_ids()
-                    .to_vec()
+                crate::checkpoint::encode(&self.tokenizer, &prompt, true)?.get_ids().to_vec()
             }
             Instruction::Tokens { ids, mask } => {
                 let vocab = self.net.llm().dims().vocab_size;

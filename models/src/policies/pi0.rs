@@ -1219,7 +1219,7 @@ impl Pi0Policy {
                 "the model directory has no tokenizer.json; send pre-tokenised ids",
             ));
         };
-        let enc = tok.encode(text, true).map_err(|e| PolicyError::Tokenizer(e.to_string()))?;
+        let enc = crate::checkpoint::encode(tok, text, true)?;
         let mut ids = enc.get_ids().to_vec();
         ids.truncate(self.max_length);
         let mask = vec![true; ids.len()];
