@@ -53,7 +53,7 @@ pub fn encode(tokenizer: &tokenizers::Tokenizer, text: &str, add_special_tokens:
         Ok(Ok(encoding)) => Ok(encoding),
         Ok(Err(e)) => Err(PolicyError::Tokenizer(e.to_string())),
         Err(_) => Err(PolicyError::Tokenizer(
-            "the tokenizer failed on this text (its tokenizer.json names a token it does not define)".into(),
+            "the tokenizers library failed on this text (the model's tokenizer.json is malformed)".into(),
         )),
     }
 }

@@ -158,35 +158,8 @@ impl CustomOp1 for GeluTanhMulHalves {
         let Some(last) = dims.last_mut() else { candle_core::bail!("gelu·up: a scalar input") };
         let f = *last / 2;
         *last = f;
-        // Rows per thread task: about MIN_PER_THREAD outputs.
-        let per = (MIN_PER_THREAD / f.max(1)).max(1);
-        let out = match storage {
-            CpuStorage::BF16(x) => {
-                let x = &x[a..b];
-                let mut out = vec![half::bf16::ZERO; x.len() / 2];
-                par_chunks(&mut out, per * f, |c, rows| {
-                    for (r, o) in rows.chunks_exact_mut(f).enumerate() {
-                        let row = &x[(c * per + r) * 2 * f..(c * per + r + 1) * 2 * f];
-                        gelu_mul_bf16(&row[..f], &row[f..], o);
-                    }
-                });
-                CpuStorage::BF16(out)
-            }
-            CpuStorage::F32(x) => {
-                let x = &x[a..b];
-                let mut out = vec![0f32; x.len() / 2];
-                par_chunks(&mut out, per * f, |c, rows| {
-                    for (r, o) in rows.chunks_exact_mut(f).enumerate() {
-                        let row = &x[(c * per + r) * 2 * f..(c * per + r + 1) * 2 * f];
-                        o.copy_from_slice(&row[..f]);
-                        gelu_mul_f32(o, &row[f..]);
-                    }
-                });
-                CpuStorage::F32(out)
-            }
-            _ => candle_core::bail!("gelu·up: needs an F32 or BF16 input"),
-        };
-        Ok((out, Shape::from(dims)))
+        let rows = (b - a).checked_div(2 * f).unwrap_or(0);
+        Ok((gelu_mul_rows((storage, a, 2 * f), (storage, a + f, 2 * f), rows, f)?, Shape::from(dims)))
     }
 }
 
@@ -198,38 +171,61 @@ impl candle_core::CustomOp2 for GeluTanhMul {
     }
 
     fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
-        let (Some((a1, b1)), Some((a2, b2))) = (l1.contiguous_offsets(), l2.contiguous_offsets()) else {
+        let (Some((a1, b1)), Some((a2, _))) = (l1.contiguous_offsets(), l2.contiguous_offsets()) else {
             candle_core::bail!("gelu·up: needs contiguous inputs");
         };
-        let out = match (s1, s2) {
-            (CpuStorage::F32(g), CpuStorage::F32(u)) => {
-                let (g, u) = (&g[a1..b1], &u[a2..b2]);
-                let mut out = g.to_vec();
-                par_rows(&mut out, MIN_PER_THREAD, |i, chunk| {
-                    let u = &u[i * MIN_PER_THREAD..i * MIN_PER_THREAD + chunk.len()];
-                    gelu_mul_f32(chunk, u);
-                });
-                CpuStorage::F32(out)
-            }
-            (CpuStorage::BF16(g), CpuStorage::BF16(u)) => {
-                let (g, u) = (&g[a1..b1], &u[a2..b2]);
-                let mut out = vec![half::bf16::ZERO; g.len()];
-                par_chunks(&mut out, MIN_PER_THREAD, |i, chunk| {
-                    let at = i * MIN_PER_THREAD;
-                    gelu_mul_bf16(&g[at..at + chunk.len()], &u[at..at + chunk.len()], chunk);
-                });
-                CpuStorage::BF16(out)
-            }
-            _ => candle_core::bail!("gelu·up: F32 or BF16 inputs of one dtype"),
-        };
-        Ok((out, l1.shape().clone()))
+        let f = l1.dims().last().copied().unwrap_or(1);
+        let rows = (b1 - a1).checked_div(f).unwrap_or(0);
+        Ok((gelu_mul_rows((s1, a1, f), (s2, a2, f), rows, f)?, l1.shape().clone()))
     }
 }
 
-fn gelu_mul_f32(gate: &mut [f32], up: &[f32]) {
-    gelu_tanh_in_place(gate);
-    for (g, &u) in gate.iter_mut().zip(up) {
-        *g *= u;
+/// `gelu(gate)·up` over `rows` rows of `f` values, split over the threads; each operand is
+/// `(storage, offset of row 0, distance between rows)`, so that separate tensors and the two
+/// halves of one stacked output are read the same way.
+fn gelu_mul_rows(
+    gate: (&CpuStorage, usize, usize),
+    up: (&CpuStorage, usize, usize),
+    rows: usize,
+    f: usize,
+) -> Result<CpuStorage> {
+    let ((gs, ga, gd), (us, ua, ud)) = (gate, up);
+    // Rows per thread task: about MIN_PER_THREAD outputs.
+    let per = (MIN_PER_THREAD / f.max(1)).max(1);
+    fn each_row<T: Copy + Default + Send + Sync>(
+        (g, ga, gd): (&[T], usize, usize),
+        (u, ua, ud): (&[T], usize, usize),
+        (rows, f, per): (usize, usize, usize),
+        kernel: fn(&[T], &[T], &mut [T]),
+    ) -> Vec<T> {
+        let mut out = vec![T::default(); rows * f];
+        if f > 0 {
+            par_chunks(&mut out, per * f, |c, chunk| {
+                for (i, o) in chunk.chunks_exact_mut(f).enumerate() {
+                    let r = c * per + i;
+                    kernel(&g[ga + r * gd..][..f], &u[ua + r * ud..][..f], o);
+                }
+            });
+        }
+        out
+    }
+    let shape = (rows, f, per);
+    Ok(match (gs, us) {
+        (CpuStorage::BF16(g), CpuStorage::BF16(u)) => {
+            CpuStorage::BF16(each_row((g, ga, gd), (u, ua, ud), shape, gelu_mul_bf16))
+        }
+        (CpuStorage::F32(g), CpuStorage::F32(u)) => {
+            CpuStorage::F32(each_row((g, ga, gd), (u, ua, ud), shape, gelu_mul_f32))
+        }
+        _ => candle_core::bail!("gelu·up: F32 or BF16 inputs of one dtype"),
+    })
+}
+
+fn gelu_mul_f32(gate: &[f32], up: &[f32], out: &mut [f32]) {
+    out.copy_from_slice(gate);
+    gelu_tanh_in_place(out);
+    for (o, &u) in out.iter_mut().zip(up) {
+        *o *= u;
     }
 }
 

@@ -13,7 +13,7 @@
 use candle_core::{D, DType, Device, Result, Tensor};
 use candle_nn::{Module, VarBuilder};
 
-use crate::nn::linear::{Linear, linear, linear_no_bias};
+use crate::nn::linear::{Linear, Projections, linear, linear_no_bias};
 
 use super::activation::{gelu_tanh_mul, gelu_tanh_mul_halves};
 use super::attention::attention;
@@ -102,33 +102,10 @@ fn gated_residual(xs: &Tensor, ys: &Tensor, gate: Option<&Tensor>) -> Result<Ten
     }
 }
 
-/// The q, k and v projections: one stacked product where the GEMM path allows it
-/// ([`Linear::fused`]), else three.
-#[derive(Debug, Clone)]
-enum Qkv {
-    Fused { qkv: Linear, q: usize, kv: usize },
-    Separate { q: Linear, k: Linear, v: Linear },
-}
-
-impl Qkv {
-    /// `(q, k, v)` of `xs`, `[B, L, ·]` each; `q` only if `with_q`.
-    fn project(&self, xs: &Tensor, with_q: bool) -> Result<(Option<Tensor>, Tensor, Tensor)> {
-        match self {
-            Qkv::Fused { qkv, q, kv } => {
-                let all = qkv.forward(xs)?;
-                let part = |at, width| all.narrow(D::Minus1, at, width);
-                Ok((with_q.then(|| part(0, *q)).transpose()?, part(*q, *kv)?, part(q + kv, *kv)?))
-            }
-            Qkv::Separate { q, k, v } => {
-                Ok((with_q.then(|| q.forward(xs)).transpose()?, k.forward(xs)?, v.forward(xs)?))
-            }
-        }
-    }
-}
-
 #[derive(Debug, Clone)]
 struct Attention {
-    qkv: Qkv,
+    /// q, k, v.
+    qkv: Projections,
     o_proj: Linear,
     num_heads: usize,
     num_kv_heads: usize,
@@ -139,15 +116,12 @@ impl Attention {
     fn new(cfg: &Config, vb: VarBuilder) -> Result<Self> {
         let (h, hd) = (cfg.hidden_size, cfg.head_dim);
         let (q_width, kv_width) = (cfg.num_attention_heads * hd, cfg.num_key_value_heads * hd);
-        let q = linear_no_bias(h, q_width, vb.pp("q_proj"))?;
-        let k = linear_no_bias(h, kv_width, vb.pp("k_proj"))?;
-        let v = linear_no_bias(h, kv_width, vb.pp("v_proj"))?;
-        let qkv = match Linear::fused(&[&q, &k, &v]) {
-            Some(qkv) => Qkv::Fused { qkv, q: q_width, kv: kv_width },
-            None => Qkv::Separate { q, k, v },
-        };
         Ok(Attention {
-            qkv,
+            qkv: Projections::new(vec![
+                linear_no_bias(h, q_width, vb.pp("q_proj"))?,
+                linear_no_bias(h, kv_width, vb.pp("k_proj"))?,
+                linear_no_bias(h, kv_width, vb.pp("v_proj"))?,
+            ]),
             o_proj: linear_no_bias(cfg.num_attention_heads * hd, h, vb.pp("o_proj"))?,
             num_heads: cfg.num_attention_heads,
             num_kv_heads: cfg.num_key_value_heads,
@@ -161,16 +135,16 @@ impl Attention {
     }
 
     /// This pass's K (rotated) and V from their projections.
-    fn kv_of(&self, k: Tensor, v: Tensor, cos_sin: &(Tensor, Tensor)) -> Result<LayerKv> {
-        let k = self.heads(k, self.num_kv_heads)?;
-        let v = self.heads(v, self.num_kv_heads)?.contiguous()?;
+    fn kv_of(&self, k: &Tensor, v: &Tensor, cos_sin: &(Tensor, Tensor)) -> Result<LayerKv> {
+        let k = self.heads(k.clone(), self.num_kv_heads)?;
+        let v = self.heads(v.clone(), self.num_kv_heads)?.contiguous()?;
         Ok(LayerKv { k: rope::apply(&k, &cos_sin.0, &cos_sin.1)?, v })
     }
 
     /// This pass's K (rotated) and V.
     fn kv(&self, xs: &Tensor, cos_sin: &(Tensor, Tensor)) -> Result<LayerKv> {
-        let (_, k, v) = self.qkv.project(xs, false)?;
-        self.kv_of(k, v, cos_sin)
+        let kv = self.qkv.outputs(xs, 1)?;
+        self.kv_of(&kv[0], &kv[1], cos_sin)
     }
 
     fn forward(
@@ -180,11 +154,10 @@ impl Attention {
         mask: &Tensor,
         prefix: Option<&LayerKv>,
     ) -> Result<(Tensor, LayerKv)> {
-        let (q, k, v) = self.qkv.project(xs, true)?;
-        let Some(q) = q else { candle_core::bail!("the q projection was not computed") };
-        let q = self.heads(q, self.num_heads)?;
+        let qkv = self.qkv.outputs(xs, 0)?;
+        let q = self.heads(qkv[0].clone(), self.num_heads)?;
         let q = rope::apply(&q, &cos_sin.0, &cos_sin.1)?;
-        let own = self.kv_of(k, v, cos_sin)?;
+        let own = self.kv_of(&qkv[1], &qkv[2], cos_sin)?;
         let ys = match prefix {
             Some(p) => {
                 let k = Tensor::cat(&[&p.k, &own.k], 2)?;
@@ -197,28 +170,18 @@ impl Attention {
     }
 }
 
-/// The gate and up projections: one stacked product where the GEMM path allows it, else two.
-#[derive(Debug, Clone)]
-enum GateUp {
-    Fused(Linear),
-    Separate { gate: Linear, up: Linear },
-}
-
 #[derive(Debug, Clone)]
 struct Mlp {
-    gate_up: GateUp,
+    /// gate, up.
+    gate_up: Projections,
     down_proj: Linear,
 }
 
 impl Mlp {
     fn new(cfg: &Config, vb: VarBuilder) -> Result<Self> {
         let (h, i) = (cfg.hidden_size, cfg.intermediate_size);
-        let gate = linear_no_bias(h, i, vb.pp("gate_proj"))?;
-        let up = linear_no_bias(h, i, vb.pp("up_proj"))?;
-        let gate_up = match Linear::fused(&[&gate, &up]) {
-            Some(fused) => GateUp::Fused(fused),
-            None => GateUp::Separate { gate, up },
-        };
+        let gate_up =
+            Projections::new(vec![linear_no_bias(h, i, vb.pp("gate_proj"))?, linear_no_bias(h, i, vb.pp("up_proj"))?]);
         Ok(Mlp { gate_up, down_proj: linear_no_bias(i, h, vb.pp("down_proj"))? })
     }
 }
@@ -226,9 +189,13 @@ impl Mlp {
 impl Module for Mlp {
     fn forward(&self, xs: &Tensor) -> Result<Tensor> {
         // gelu_pytorch_tanh(gate) · up.
-        let h = match &self.gate_up {
-            GateUp::Fused(gate_up) => gelu_tanh_mul_halves(&gate_up.forward(xs)?)?,
-            GateUp::Separate { gate, up } => gelu_tanh_mul(&gate.forward(xs)?, &up.forward(xs)?)?,
+        let h = match self.gate_up.stacked() {
+            // The stacked output read in place: gate and up are its two halves.
+            Some(both) => gelu_tanh_mul_halves(&both.forward(xs)?)?,
+            None => {
+                let parts = self.gate_up.outputs(xs, 0)?;
+                gelu_tanh_mul(&parts[0], &parts[1])?
+            }
         };
         self.down_proj.forward(&h)
     }

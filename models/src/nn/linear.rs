@@ -148,6 +148,52 @@ impl Module for Linear {
     }
 }
 
+/// Several projections of one input (q/k/v, gate/up): one stacked product where
+/// [`Linear::fused`] allows it, else one product each.
+#[derive(Clone, Debug)]
+pub enum Projections {
+    /// The stacked layer and each part's output width.
+    Fused { layer: Linear, widths: Vec<usize> },
+    /// The parts as they are.
+    Separate(Vec<Linear>),
+}
+
+impl Projections {
+    /// Stacks `parts` if it can (the parts are dropped then: one copy of the weights stays).
+    pub fn new(parts: Vec<Linear>) -> Self {
+        match Linear::fused(&parts.iter().collect::<Vec<_>>()) {
+            Some(layer) => Projections::Fused { layer, widths: parts.iter().map(Linear::out_features).collect() },
+            None => Projections::Separate(parts),
+        }
+    }
+
+    /// The stacked layer, if the parts were stacked.
+    pub fn stacked(&self) -> Option<&Linear> {
+        match self {
+            Projections::Fused { layer, .. } => Some(layer),
+            Projections::Separate(_) => None,
+        }
+    }
+
+    /// The outputs of parts `from..` for `xs` (views of the stacked output when fused, which
+    /// computes every part).
+    pub fn outputs(&self, xs: &Tensor, from: usize) -> Result<Vec<Tensor>> {
+        match self {
+            Projections::Fused { layer, widths } => {
+                let all = layer.forward(xs)?;
+                let mut at = widths[..from.min(widths.len())].iter().sum::<usize>();
+                let mut out = Vec::with_capacity(widths.len().saturating_sub(from));
+                for &w in widths.iter().skip(from) {
+                    out.push(all.narrow(candle_core::D::Minus1, at, w)?);
+                    at += w;
+                }
+                Ok(out)
+            }
+            Projections::Separate(parts) => parts.iter().skip(from).map(|l| l.forward(xs)).collect(),
+        }
+    }
+}
+
 /// A linear layer of `in_dim → out_dim` with a bias, from `weight` and `bias` under `vb`.
 pub fn linear(in_dim: usize, out_dim: usize, vb: VarBuilder) -> Result<Linear> {
     let weight = vb.get((out_dim, in_dim), "weight")?;

@@ -7,7 +7,7 @@
 use candle_core::{Result, Tensor};
 use candle_nn::{LayerNorm, Module, VarBuilder, layer_norm};
 
-use crate::nn::linear::{Linear, linear};
+use crate::nn::linear::{Linear, Projections, linear};
 
 use super::activation::gelu_tanh;
 use super::attention::attention;
@@ -76,16 +76,10 @@ impl Embeddings {
     }
 }
 
-/// The q, k and v projections: one stacked product where the GEMM path allows it, else three.
-#[derive(Debug, Clone)]
-enum Qkv {
-    Fused(Linear),
-    Separate([Linear; 3]),
-}
-
 #[derive(Debug, Clone)]
 struct SelfAttention {
-    qkv: Qkv,
+    /// q, k, v.
+    qkv: Projections,
     out_proj: Linear,
     num_heads: usize,
     head_dim: usize,
@@ -94,13 +88,10 @@ struct SelfAttention {
 impl SelfAttention {
     fn new(cfg: &VisionConfig, vb: VarBuilder) -> Result<Self> {
         let h = cfg.hidden_size;
-        let parts = [linear(h, h, vb.pp("q_proj"))?, linear(h, h, vb.pp("k_proj"))?, linear(h, h, vb.pp("v_proj"))?];
-        let qkv = match Linear::fused(&[&parts[0], &parts[1], &parts[2]]) {
-            Some(fused) => Qkv::Fused(fused),
-            None => Qkv::Separate(parts),
-        };
+        let parts =
+            vec![linear(h, h, vb.pp("q_proj"))?, linear(h, h, vb.pp("k_proj"))?, linear(h, h, vb.pp("v_proj"))?];
         Ok(SelfAttention {
-            qkv,
+            qkv: Projections::new(parts),
             out_proj: linear(h, h, vb.pp("out_proj"))?,
             num_heads: cfg.num_attention_heads,
             head_dim: h / cfg.num_attention_heads,
@@ -110,18 +101,12 @@ impl SelfAttention {
 
 impl Module for SelfAttention {
     fn forward(&self, xs: &Tensor) -> Result<Tensor> {
-        let (b_sz, seq_len, width) = xs.dims3()?;
-        let heads = |t: Tensor| t.reshape((b_sz, seq_len, self.num_heads, self.head_dim))?.transpose(1, 2);
-        let [q, k, v] = match &self.qkv {
-            Qkv::Fused(qkv) => {
-                let all = qkv.forward(xs)?;
-                [0, 1, 2].map(|i| all.narrow(2, i * width, width))
-            }
-            Qkv::Separate(parts) => [0, 1, 2].map(|i| parts[i].forward(xs)),
-        };
-        let q = heads(q?)?;
-        let k = heads(k?)?.contiguous()?;
-        let v = heads(v?)?;
+        let (b_sz, seq_len, _) = xs.dims3()?;
+        let heads = |t: &Tensor| t.reshape((b_sz, seq_len, self.num_heads, self.head_dim))?.transpose(1, 2);
+        let qkv = self.qkv.outputs(xs, 0)?;
+        let q = heads(&qkv[0])?;
+        let k = heads(&qkv[1])?.contiguous()?;
+        let v = heads(&qkv[2])?;
         let ys = attention(&q, &k, &v, None, (self.head_dim as f64).powf(-0.5))?;
         self.out_proj.forward(&ys)
     }

@@ -19,8 +19,9 @@
 //! rounding moved OpenVLA's tiny BF16 fixture further from its reference (14 of 21 action tokens
 //! agreed instead of 18). Blocking: each thread owns a range of column panels; over it, row blocks of
 //! [`MC`] rows, groups of [`PG`] panels and K blocks of [`KC`] values keep the activation block
-//! and the group's partial sums in L2 and the panel slice in L1; the register tile is [`MR`] rows × [`NR`] columns (16 accumulators). Measured on the
-//! CPUs here in `docs/benchmarks.md` (`cargo run --release -p a4a-models --example gemm_bench`).
+//! and the group's partial sums in L2 and the panel slice in L1; the register tile is [`MR`]
+//! rows × [`NR`] columns (16 accumulators). Measured on the CPUs here in `docs/benchmarks.md`
+//! (`cargo run --release -p a4a-models --example gemm_bench`).
 //!
 //! `A4A_GEMM=auto|mkl|avx512bf16|avx512|portable` overrides the choice (a path the CPU cannot run is
 //! refused with a warning and `auto` is used).
@@ -282,18 +283,18 @@ impl PackedBf16 {
                 for (p, panel) in data.chunks_mut(kp2 * NR).enumerate() {
                     pack_panel(p, panel);
                 }
-                return PackedBf16 { n, k, kp2, data, bias, row_major: false };
+            } else {
+                std::thread::scope(|s| {
+                    for (c, chunk) in data.chunks_mut(per * kp2 * NR).enumerate() {
+                        let pack_panel = &pack_panel;
+                        s.spawn(move || {
+                            for (i, panel) in chunk.chunks_mut(kp2 * NR).enumerate() {
+                                pack_panel(c * per + i, panel);
+                            }
+                        });
+                    }
+                });
             }
-            std::thread::scope(|s| {
-                for (c, chunk) in data.chunks_mut(per * kp2 * NR).enumerate() {
-                    let pack_panel = &pack_panel;
-                    s.spawn(move || {
-                        for (i, panel) in chunk.chunks_mut(kp2 * NR).enumerate() {
-                            pack_panel(c * per + i, panel);
-                        }
-                    });
-                }
-            });
         }
         PackedBf16 { n, k, kp2, data, bias, row_major: false }
     }
@@ -316,8 +317,8 @@ impl PackedBf16 {
     /// (then the stacked weight's panels are the parts' panels one after the other, and nothing
     /// is re-packed). Biases are all there or all absent.
     pub fn concat(parts: &[&PackedBf16]) -> Option<PackedBf16> {
-        let (first, last) = (parts.first()?, parts.last()?);
-        let whole = parts[..parts.len() - 1].iter().all(|p| p.n.is_multiple_of(NR));
+        let (first, init) = (parts.first()?, &parts[..parts.len() - 1]);
+        let whole = init.iter().all(|p| p.n.is_multiple_of(NR));
         if !whole || parts.iter().any(|p| p.k != first.k || p.row_major || p.bias.is_some() != first.bias.is_some()) {
             return None;
         }
@@ -327,7 +328,6 @@ impl PackedBf16 {
         }
         let bias = first.bias.as_ref().map(|_| parts.iter().flat_map(|p| p.bias.iter().flatten().copied()).collect());
         let n = parts.iter().map(|p| p.n).sum();
-        debug_assert!(last.n <= n);
         Some(PackedBf16 { n, k: first.k, kp2: first.kp2, data, bias, row_major: false })
     }
 
@@ -475,7 +475,7 @@ impl PackedBf16 {
         let mut partial = if kblocks > 1 { vec![0f32; block_rows * PG.min(panels.len()) * NR] } else { Vec::new() };
         // BF16 activations for the F32 kernel, widened once per cache block.
         let widen_a = matches!(a, Lhs::Bf16(_)) && path == GemmPath::Avx512;
-        let mut widened = if widen_a { vec![0f32; MC.min(m) * KC] } else { Vec::new() };
+        let mut widened = if widen_a { vec![0f32; block_rows * KC] } else { Vec::new() };
         let mut tile = [[0f32; NR]; MR];
         let groups = panels.clone().step_by(PG).map(|g| g..(g + PG).min(panels.end));
         for (r0, group) in (0..m).step_by(MC).flat_map(|r0| groups.clone().map(move |g| (r0, g))) {
